@@ -1,0 +1,5 @@
+import sys
+
+from cliport.cli import main
+
+sys.exit(main())

@@ -1,0 +1,335 @@
+"""Registries of named components and the validation of specs against their constructors.
+
+A component is a class (usually an ``nn.Module``) whose keyword-only, annotated constructor
+arguments are its schema. A spec node is plain data: ``{"type": NAME, option: value, ...}``.
+
+Two annotation markers extend plain types:
+
+* ``Annotated[T, DERIVED]``: the value is computed and passed by the parent that builds the
+  component (channel counts, for example). It must never be written in a spec.
+* ``Annotated[dict | None, Child("fusions")]``: the value is a nested spec node validated
+  against another registry (by role name). The component receives the resolved node and
+  builds it itself with ``Registry.build(node, name, **derived)``.
+
+This module depends on the standard library only.
+"""
+from __future__ import annotations
+
+import contextvars
+import difflib
+import inspect
+import types
+import typing
+from dataclasses import dataclass
+from typing import Any, Callable, Literal, Union
+
+__all__ = ["SpecError", "Registry", "Child", "DERIVED", "Option", "registries"]
+
+
+class SpecError(ValueError):
+    """A spec is invalid. ``path`` is the dotted path of the offending node or option."""
+
+    def __init__(self, path: str, message: str):
+        self.path = path or "<root>"
+        self.message = message
+        super().__init__(f"{self.path}: {message}")
+
+
+class _DerivedMarker:
+    def __repr__(self) -> str:  # pragma: no cover - cosmetic
+        return "DERIVED"
+
+
+#: Marks a constructor argument whose value the parent derives; see the module docstring.
+DERIVED = _DerivedMarker()
+
+
+@dataclass(frozen=True)
+class Child:
+    """Marks a constructor argument that is a nested spec for the registry of ``role``."""
+
+    role: str
+
+
+@dataclass
+class Option:
+    name: str
+    annotation: Any
+    default: Any
+    required: bool
+    derived: bool
+    child: Child | None
+
+    def describe(self) -> str:
+        kind = f"spec of {self.child.role}" if self.child else _type_name(self.annotation)
+        if self.required:
+            return f"{self.name}: {kind} (required)"
+        return f"{self.name}: {kind} = {self.default!r}"
+
+
+_registries: dict[str, "Registry"] = {}
+_build_path: contextvars.ContextVar[str] = contextvars.ContextVar("cliport_build_path", default="")
+
+
+def registries() -> dict[str, "Registry"]:
+    """All registries by role name."""
+    return dict(_registries)
+
+
+def _join(path: str, name: str | int) -> str:
+    if isinstance(name, int):
+        return f"{path}[{name}]"
+    return f"{path}.{name}" if path else name
+
+
+def _suggest(word: str, choices) -> str:
+    choices = sorted(choices)
+    close = difflib.get_close_matches(word, choices, n=1, cutoff=0.6)
+    hint = f"; did you mean {close[0]!r}?" if close else ""
+    return f"{hint} Valid choices: {', '.join(choices) if choices else '(none)'}"
+
+
+def _strip_annotated(annotation):
+    if typing.get_origin(annotation) is typing.Annotated:
+        args = typing.get_args(annotation)
+        return args[0], args[1:]
+    return annotation, ()
+
+
+def _type_name(annotation) -> str:
+    annotation, _ = _strip_annotated(annotation)
+    if annotation is inspect.Parameter.empty:
+        return "any"
+    origin = typing.get_origin(annotation)
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in typing.get_args(annotation))
+    if origin in (Union, types.UnionType):
+        return " | ".join(_type_name(a) for a in typing.get_args(annotation))
+    if annotation is type(None):
+        return "null"
+    if origin is not None:
+        args = ", ".join(_type_name(a) for a in typing.get_args(annotation) if a is not Ellipsis)
+        return f"{getattr(origin, '__name__', str(origin))}[{args}]"
+    return getattr(annotation, "__name__", str(annotation))
+
+
+def _check_value(value, annotation, path: str):
+    """Return the value (ints widened to float where a float is asked) or raise SpecError."""
+    annotation, _ = _strip_annotated(annotation)
+    if annotation is inspect.Parameter.empty or annotation is Any:
+        return value
+    origin = typing.get_origin(annotation)
+    args = typing.get_args(annotation)
+    if origin is Literal:
+        if value in args and not (isinstance(value, bool) and not any(isinstance(a, bool) for a in args)):
+            return value
+        if isinstance(value, str):
+            raise SpecError(path, f"{value!r} is not a valid choice{_suggest(value, [str(a) for a in args])}")
+        raise SpecError(path, f"expected {_type_name(annotation)}, got {value!r}")
+    if origin in (Union, types.UnionType):
+        errors = []
+        for arg in args:
+            try:
+                return _check_value(value, arg, path)
+            except SpecError as err:
+                errors.append(err)
+        literal_errors = [e for e in errors if "valid choice" in e.message]
+        if literal_errors:
+            raise literal_errors[0]
+        raise SpecError(path, f"expected {_type_name(annotation)}, got {value!r}")
+    if annotation is type(None):
+        if value is None:
+            return None
+        raise SpecError(path, f"expected null, got {value!r}")
+    if annotation is bool:
+        if isinstance(value, bool):
+            return value
+        raise SpecError(path, f"expected bool, got {value!r}")
+    if annotation is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise SpecError(path, f"expected int, got {value!r}")
+    if annotation is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise SpecError(path, f"expected float, got {value!r}")
+    if annotation is str:
+        if isinstance(value, str):
+            return value
+        raise SpecError(path, f"expected str, got {value!r}")
+    if origin in (list, tuple) or annotation in (list, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise SpecError(path, f"expected a list ({_type_name(annotation)}), got {value!r}")
+        if not args:
+            return list(value)
+        if origin is tuple and not (len(args) == 2 and args[1] is Ellipsis):
+            if len(value) != len(args):
+                raise SpecError(path, f"expected {len(args)} items ({_type_name(annotation)}), got {len(value)}")
+            return [_check_value(v, a, _join(path, i)) for i, (v, a) in enumerate(zip(value, args))]
+        return [_check_value(v, args[0], _join(path, i)) for i, v in enumerate(value)]
+    if origin is dict or annotation is dict:
+        if not isinstance(value, dict):
+            raise SpecError(path, f"expected a mapping, got {value!r}")
+        return dict(value)
+    if isinstance(annotation, type):
+        if isinstance(value, annotation):
+            return value
+        raise SpecError(path, f"expected {annotation.__name__}, got {value!r}")
+    return value
+
+
+class Registry:
+    """Named components of one role (vision encoders, fusion ops, heads, ...)."""
+
+    def __init__(self, role: str, doc: str = ""):
+        if role in _registries:
+            raise ValueError(f"a registry for role {role!r} already exists")
+        self.role = role
+        self.doc = doc
+        self._entries: dict[str, type] = {}
+        _registries[role] = self
+
+    # -- registration -------------------------------------------------------------------------
+    def register(self, name: str) -> Callable[[type], type]:
+        """Class decorator: ``@FUSIONS.register("mult")``."""
+
+        def decorator(cls: type) -> type:
+            if name in self._entries and self._entries[name] is not cls:
+                raise ValueError(f"{self.role}: {name!r} is already registered to {self._entries[name]!r}")
+            self.options_of(cls)  # fail early on a malformed schema
+            self._entries[name] = cls
+            cls.registry_name = name
+            return cls
+
+        return decorator
+
+    def names(self) -> list[str]:
+        return sorted(self._entries)
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._entries
+
+    def get(self, name: str, path: str = "") -> type:
+        if not isinstance(name, str):
+            raise SpecError(_join(path, "type"), f"expected the name of a {self.role} entry, got {name!r}")
+        try:
+            return self._entries[name]
+        except KeyError:
+            raise SpecError(
+                _join(path, "type"), f"unknown {self.role} type {name!r}{_suggest(name, self._entries)}"
+            ) from None
+
+    # -- schema -------------------------------------------------------------------------------
+    @staticmethod
+    def options_of(cls: type) -> dict[str, Option]:
+        signature = inspect.signature(cls.__init__)
+        hints = typing.get_type_hints(cls.__init__, include_extras=True)
+        options: dict[str, Option] = {}
+        for pname, param in list(signature.parameters.items())[1:]:
+            if param.kind in (param.VAR_KEYWORD, param.VAR_POSITIONAL):
+                continue
+            if param.kind is not param.KEYWORD_ONLY:
+                raise TypeError(f"{cls.__name__}: constructor argument {pname!r} must be keyword-only")
+            annotation = hints.get(pname, param.annotation)
+            _, extras = _strip_annotated(annotation)
+            child = next((e for e in extras if isinstance(e, Child)), None)
+            derived = any(e is DERIVED for e in extras)
+            required = param.default is inspect.Parameter.empty
+            options[pname] = Option(pname, annotation, None if required else param.default, required, derived, child)
+        return options
+
+    def options(self, name: str) -> dict[str, Option]:
+        return self.options_of(self.get(name))
+
+    # -- validation ---------------------------------------------------------------------------
+    def validate(self, node: Any, path: str = "") -> dict:
+        """Check a spec node (and its children) and return it with every default filled in."""
+        if not isinstance(node, dict):
+            raise SpecError(path, f"expected a {self.role} spec (a mapping with 'type'), got {node!r}")
+        if "type" not in node:
+            raise SpecError(path, f"missing 'type'; valid {self.role} types: {', '.join(self.names())}")
+        cls = self.get(node["type"], path)
+        options = self.options_of(cls)
+        settable = {n for n, o in options.items() if not o.derived}
+        for key in node:
+            if key == "type":
+                continue
+            if key not in options:
+                raise SpecError(
+                    _join(path, key),
+                    f"{node['type']!r} has no option {key!r}{_suggest(key, settable)}",
+                )
+            if options[key].derived:
+                raise SpecError(
+                    _join(path, key),
+                    f"{key!r} is derived by the parent of {node['type']!r} and must not be written in a spec",
+                )
+        resolved: dict[str, Any] = {"type": node["type"]}
+        for oname, opt in options.items():
+            if opt.derived:
+                continue
+            opath = _join(path, oname)
+            if oname in node:
+                value = node[oname]
+            elif opt.required:
+                raise SpecError(opath, f"{node['type']!r} requires option {oname!r} ({opt.describe()})")
+            else:
+                value = opt.default
+            if opt.child is not None:
+                if value is None:
+                    base, _ = _strip_annotated(opt.annotation)
+                    if typing.get_origin(base) not in (Union, types.UnionType) or type(None) not in typing.get_args(base):
+                        raise SpecError(opath, f"a {opt.child.role} spec is required here")
+                    resolved[oname] = None
+                else:
+                    resolved[oname] = _registries[opt.child.role].validate(value, opath)
+            else:
+                resolved[oname] = _check_value(value, opt.annotation, opath)
+        hook = getattr(cls, "validate_spec", None)
+        if hook is not None:
+            hook(resolved, path)
+        return resolved
+
+    # -- building -----------------------------------------------------------------------------
+    def build(self, node: Any, name: str | None = None, /, **derived) -> Any:
+        """Build a component from a resolved (or raw) spec node.
+
+        ``name`` is the child's option name, used for the dotted path in errors; ``derived``
+        are the values the parent computes. An already-built object passes through unchanged.
+        """
+        if node is None or not isinstance(node, dict):
+            return node
+        parent = _build_path.get()
+        path = _join(parent, name) if name else parent
+        resolved = self.validate(node, path)
+        cls = self.get(resolved["type"], path)
+        options = self.options_of(cls)
+        missing = [n for n, o in options.items() if o.derived and o.required and n not in derived]
+        if missing:
+            raise SpecError(path, f"{resolved['type']!r} needs derived values {missing} from its parent")
+        kwargs = {k: v for k, v in resolved.items() if k != "type"}
+        kwargs.update({k: v for k, v in derived.items() if k in options})
+        token = _build_path.set(path)
+        try:
+            obj = cls(**kwargs)
+        finally:
+            _build_path.reset(token)
+        try:
+            obj.spec = resolved
+        except AttributeError:  # pragma: no cover - objects without a __dict__
+            pass
+        return obj
+
+    def __repr__(self) -> str:
+        return f"Registry({self.role!r}, {len(self._entries)} entries)"
+
+
+# One registry per role. Components register themselves where they are defined; the package's
+# ``__init__`` imports those modules so that every built-in entry is available.
+VISION_ENCODERS = Registry("vision_encoders", "image backbones exposing multi-scale features")
+TEXT_ENCODERS = Registry("text_encoders", "instruction encoders producing sentence and token features")
+STREAMS = Registry("streams", "dense networks: spatial ResNets, semantic LingUNet decoders")
+FCNS = Registry("fcns", "one- or two-stream fully convolutional networks assembled from streams")
+FUSIONS = Registry("fusions", "operations combining two feature maps or a feature map and a vector")
+HEADS = Registry("heads", "pick (attention) and place (transport) heads")
+POLICIES = Registry("policies", "complete pick-and-place policies")
