@@ -16,6 +16,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("cliport.evaluate:main", "evaluate checkpoints on stored val/test scenes"),
     "ablate": ("cliport.ablate:main", "run a table of experiments end to end"),
     "show": ("cliport.show:main", "draw affordance heatmaps or an episode video"),
+    "quickstart": ("cliport.quickstart:main", "demos -> train -> eval -> table on CPU in minutes"),
 }
 
 
