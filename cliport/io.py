@@ -1,0 +1,104 @@
+"""Saving and loading policies (safetensors weights + the resolved spec as JSON) and atomic writes."""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+WEIGHTS_FILE = "weights.safetensors"
+SPEC_FILE = "spec.json"
+FORMAT = "cliport-policy/1"
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that readers see the old file or the whole new one."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_write_json(path: str | os.PathLike, data: Any) -> None:
+    atomic_write_text(path, json.dumps(data, indent=2, sort_keys=False) + "\n")
+
+
+def read_json(path: str | os.PathLike) -> Any:
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: file not found") from None
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path}: not valid JSON ({err})") from None
+
+
+def save(policy: torch.nn.Module, directory: str | os.PathLike) -> Path:
+    """Write the policy's weights (trainable parts and buffers; frozen shared encoders are not
+    part of its state) as safetensors, and its resolved spec as JSON, into ``directory``."""
+    from safetensors.torch import save as save_tensors
+
+    from cliport import __version__
+
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    spec = getattr(policy, "spec", None)
+    if spec is None:
+        raise ValueError("this policy has no resolved spec; build it with cliport.create_policy")
+    state = {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
+    atomic_write_bytes(directory / WEIGHTS_FILE, save_tensors(state, metadata={"format": FORMAT}))
+    atomic_write_json(directory / SPEC_FILE, {"format": FORMAT, "cliport_version": __version__, "spec": spec})
+    return directory
+
+
+def load_state(path: str | os.PathLike, device: str | torch.device = "cpu") -> dict[str, torch.Tensor]:
+    """Read a safetensors file with an error naming the file when it is missing or damaged."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: weights file not found")
+    try:
+        return load_file(str(path), device=str(device))
+    except (SafetensorError, OSError, ValueError) as err:
+        raise ValueError(f"{path}: not a readable safetensors file ({err})") from None
+
+
+def load(directory: str | os.PathLike, device: str | torch.device = "cpu", overrides=None) -> torch.nn.Module:
+    """Rebuild a policy from the spec saved beside its weights and load the weights.
+
+    ``overrides`` (dotted ``key=value`` strings) may change how pretrained encoders are found
+    (for example a local weights path), never the trained architecture.
+    """
+    from cliport import create_policy
+    from cliport.specs import apply_overrides
+
+    directory = Path(directory)
+    meta = read_json(directory / SPEC_FILE)
+    if not isinstance(meta, dict) or "spec" not in meta:
+        raise ValueError(f"{directory / SPEC_FILE}: missing the 'spec' field")
+    policy = create_policy(apply_overrides(meta["spec"], overrides))
+    state = load_state(directory / WEIGHTS_FILE, device="cpu")
+    result = policy.load_state_dict(state, strict=False)
+    if result.missing_keys or result.unexpected_keys:
+        raise ValueError(
+            f"{directory / WEIGHTS_FILE}: weights do not match the saved spec "
+            f"(missing {result.missing_keys[:5]}, unexpected {result.unexpected_keys[:5]})"
+        )
+    return policy.to(device)

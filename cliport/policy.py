@@ -1,0 +1,195 @@
+"""The pick-and-place policy: a pick head and a place head built from one FCN template.
+
+``PickPlacePolicy`` is registered as ``pick_place`` in the ``policies`` registry. The ``streams``
+spec is the template used by every FCN of both heads (pick, place key, place query); the heads
+build their FCNs from it with their own output fusion and channel count.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Annotated, Any, Literal, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from cliport import geometry
+from cliport.registry import HEADS, POLICIES, TEXT_ENCODERS, Child, SpecError, _join
+
+GoalKind = Literal["language", "image", "none"]
+
+
+@dataclass
+class Action:
+    """One pick-and-place action predicted by a policy.
+
+    Pixels are (u, v) = (row, column) of the 320x160 heightmap; angles are the policy's discrete
+    rotations in radians (the place angle relative to the pick, as in training); poses are world
+    ``[x, y, z, yaw]`` with z read from the heightmap at the pixel.
+    """
+
+    pick: tuple[int, int]
+    pick_theta: float
+    place: tuple[int, int]
+    place_theta: float
+    pick_pose: np.ndarray
+    place_pose: np.ndarray
+    heatmaps: dict[str, np.ndarray] | None = field(default=None, repr=False)
+
+    def env_action(self) -> dict[str, np.ndarray]:
+        """The simulator's action dict."""
+        return {"pick": self.pick_pose.astype(np.float32), "place": self.place_pose.astype(np.float32)}
+
+
+def _find_types(node: Any, path: str = "") -> list[tuple[str, str, dict]]:
+    """All (path, type, node) of typed nodes below ``node``."""
+    found = []
+    if isinstance(node, dict):
+        if "type" in node:
+            found.append((path, node["type"], node))
+        for key, value in node.items():
+            found.extend(_find_types(value, _join(path, key)))
+    return found
+
+
+def _as_image_batch(observation, device) -> torch.Tensor:
+    """Env observation dict, [H,W,6] array, or [6,H,W]/[B,6,H,W] tensor -> [B,6,H,W] float."""
+    if isinstance(observation, dict):
+        color = np.asarray(observation["color"], dtype=np.float32)
+        height = np.asarray(observation["height"], dtype=np.float32)
+        observation = np.concatenate([color, np.repeat(height[..., None], 3, axis=-1)], axis=-1)
+    if isinstance(observation, np.ndarray):
+        if observation.ndim == 3 and observation.shape[-1] == 6:
+            observation = observation.transpose(2, 0, 1)
+        elif observation.ndim == 4 and observation.shape[-1] == 6:
+            observation = observation.transpose(0, 3, 1, 2)
+        observation = torch.from_numpy(np.ascontiguousarray(observation, dtype=np.float32))
+    image = observation.to(device=device, dtype=torch.float32)
+    if image.dim() == 3:
+        image = image.unsqueeze(0)
+    if image.dim() != 4 or image.shape[1] != 6:
+        raise ValueError(f"expected an observation of shape [B, 6, H, W] or [H, W, 6], got {tuple(image.shape)}")
+    return image
+
+
+@POLICIES.register("pick_place")
+class PickPlacePolicy(nn.Module):
+    """Pick head + place head over a shared FCN template (CLIPort, Transporter and variants)."""
+
+    def __init__(
+        self,
+        *,
+        goal: GoalKind = "language",
+        streams: Annotated[dict, Child("fcns")],
+        pick: Annotated[dict, Child("heads")],
+        place: Annotated[dict, Child("heads")],
+    ):
+        super().__init__()
+        self.goal_kind = goal
+        self.pick = HEADS.build(pick, "pick", streams=streams, in_channels=6)
+        self.place = HEADS.build(place, "place", streams=streams, in_channels=6)
+
+    # -- spec checks across components ---------------------------------------------------------
+    @classmethod
+    def validate_spec(cls, node: dict, path: str) -> None:
+        goal = node["goal"]
+        nodes = _find_types(node["streams"], _join(path, "streams"))
+        text_paths = sorted(p for p, t, _ in nodes if t in TEXT_ENCODERS)
+        if goal == "language" and not text_paths:
+            raise SpecError(_join(path, "goal"), "goal is 'language' but no stream encodes language; "
+                            "add a text encoder or set goal: none")
+        if goal in ("none", "image") and text_paths:
+            raise SpecError(text_paths[0], f"goal is {goal!r} but this stream encodes language; "
+                            "remove it (null) or set goal: language")
+        for head in ("pick", "place"):
+            head_type = node[head]["type"]
+            image_head = head_type.endswith("_image_goal")
+            if (goal == "image") != image_head:
+                want = "an *_image_goal head" if goal == "image" else "a head without image goal"
+                raise SpecError(_join(_join(path, head), "type"), f"goal is {goal!r}, which needs {want}, got {head_type!r}")
+        two_stream = node["streams"]["type"] == "two_stream"
+        for head in ("pick", "place"):
+            if "output_fusion" not in node[head]:
+                continue
+            fusion = node[head]["output_fusion"]
+            if two_stream and fusion is None:
+                raise SpecError(_join(_join(path, head), "output_fusion"),
+                                "a two-stream FCN needs an output fusion to combine its streams")
+            if not two_stream and fusion is not None:
+                raise SpecError(_join(_join(path, head), "output_fusion"),
+                                f"{node['streams']['type']!r} has a single stream: set output_fusion to null")
+
+    # -- training --------------------------------------------------------------------------------
+    @property
+    def device(self) -> torch.device:
+        for tensor in self.parameters():
+            return tensor.device
+        for tensor in self.buffers():
+            return tensor.device
+        return torch.device("cpu")
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        return [p for p in self.parameters() if p.requires_grad]
+
+    def _goal(self, goal, batch_size: int, device):
+        if self.goal_kind == "none":
+            return None
+        if goal is None:
+            raise ValueError(f"this policy is conditioned on a {self.goal_kind} goal, but none was given")
+        if self.goal_kind == "language":
+            goal = [goal] if isinstance(goal, str) else list(goal)
+            if len(goal) != batch_size:
+                raise ValueError(f"{len(goal)} instructions for a batch of {batch_size} observations")
+            return goal
+        return _as_image_batch(goal, device)
+
+    def loss(self, batch: dict) -> dict[str, torch.Tensor]:
+        """Cross-entropy losses of the pick and place heads for a training batch."""
+        device = self.device
+        image = batch["image"].to(device, non_blocking=True)
+        goal = self._goal(batch.get("goal"), image.shape[0], device)
+        pick = batch["pick"].to(device)
+        place = batch["place"].to(device)
+        pick_theta = batch["pick_theta"].to(device, torch.float32)
+        place_theta = batch["place_theta"].to(device, torch.float32)
+        pick_loss = self.pick.loss(image, goal, pick, pick_theta)
+        place_loss = self.place.loss(image, goal, place, place_theta, pivot=pick)
+        return {"pick": pick_loss, "place": place_loss, "total": pick_loss + place_loss}
+
+    # -- inference -------------------------------------------------------------------------------
+    @torch.no_grad()
+    def act(self, observation, goal=None, *, return_heatmaps: bool = False) -> Action | list[Action]:
+        """Predict pick and place for one observation (returns an Action) or a batch (a list).
+
+        ``observation`` is the env's observation dict, a [320,160,6] array or a [B,6,H,W] tensor;
+        ``goal`` is an instruction (or a list of B), a goal observation, or None.
+        """
+        single = not (torch.is_tensor(observation) and observation.dim() == 4) and not (
+            isinstance(observation, np.ndarray) and observation.ndim == 4
+        )
+        was_training = self.training
+        self.eval()
+        try:
+            image = _as_image_batch(observation, self.device)
+            goal_in = self._goal(goal, image.shape[0], image.device)
+            pick = self.pick.predict(image, goal_in)
+            place = self.place.predict(image, goal_in, pivot=pick.pixel)
+        finally:
+            self.train(was_training)
+        heights = image[:, 3].cpu().numpy()
+        actions = []
+        for b in range(image.shape[0]):
+            p0 = tuple(int(c) for c in pick.pixel[b].tolist())
+            p1 = tuple(int(c) for c in place.pixel[b].tolist())
+            t0, t1 = float(pick.theta[b]), float(place.theta[b])
+            # Rotations are taken about -z, and the place angle is relative to the pick (B.5).
+            pick_pose = np.array([*geometry.pix_to_xyz(p0, heights[b]), -t0])
+            place_pose = np.array([*geometry.pix_to_xyz(p1, heights[b]), -(t0 + t1)])
+            maps = None
+            if return_heatmaps:
+                maps = {"pick": pick.heatmap[b].float().cpu().numpy(), "place": place.heatmap[b].float().cpu().numpy()}
+            actions.append(Action(p0, t0, p1, t1, pick_pose, place_pose, maps))
+        return actions[0] if single else actions
+
+    def extra_repr(self) -> str:
+        return f"goal={self.goal_kind!r}"
