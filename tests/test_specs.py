@@ -1,0 +1,178 @@
+"""Registry schemas, validation errors, the merge rule, extends and dotted overrides.
+
+These tests use small components registered here, so they do not depend on the model library.
+"""
+from typing import Annotated, Literal
+
+import pytest
+
+from cliport.registry import DERIVED, Child, Registry, SpecError
+from cliport.specs import apply_overrides, load_spec, merge, parse_override
+
+PARTS = Registry("test_parts")
+WHOLES = Registry("test_wholes")
+
+
+@PARTS.register("linear")
+class Linear:
+    def __init__(self, *, width: int = 4, scale: float = 1.0, channels: Annotated[int, DERIVED]):
+        self.width, self.scale, self.channels = width, scale, channels
+
+
+@PARTS.register("gate")
+class Gate:
+    def __init__(self, *, mode: Literal["soft", "hard"] = "soft", channels: Annotated[int, DERIVED]):
+        self.mode, self.channels = mode, channels
+
+
+@WHOLES.register("model")
+class Model:
+    def __init__(
+        self,
+        *,
+        depth: int,
+        name: str = "m",
+        sizes: list[int] = (1, 2),
+        head: Annotated[dict, Child("test_parts")],
+        extra: Annotated[dict | None, Child("test_parts")] = None,
+        tag: str | None = None,
+    ):
+        self.depth = depth
+        self.head = PARTS.build(head, "head", channels=depth * 2)
+        self.extra = PARTS.build(extra, "extra", channels=1)
+        self.tag = tag
+
+    @classmethod
+    def validate_spec(cls, node, path):
+        if node["depth"] > 100:
+            raise SpecError(f"{path}.depth" if path else "depth", "depth must be at most 100")
+
+
+GOOD = {"type": "model", "depth": 3, "head": {"type": "linear", "width": 8}}
+
+
+def test_validate_fills_defaults_and_children():
+    resolved = WHOLES.validate(GOOD)
+    assert resolved == {
+        "type": "model", "depth": 3, "name": "m", "sizes": [1, 2],
+        "head": {"type": "linear", "width": 8, "scale": 1.0}, "extra": None, "tag": None,
+    }
+
+
+def test_build_passes_derived_values_and_keeps_spec():
+    model = WHOLES.build(GOOD)
+    assert model.head.channels == 6 and model.head.width == 8
+    assert model.spec["head"]["scale"] == 1.0
+    prebuilt = Linear(channels=3)
+    assert PARTS.build(prebuilt) is prebuilt  # already-built objects pass through
+
+
+@pytest.mark.parametrize(
+    "spec, path, words",
+    [
+        ({**GOOD, "type": "modle"}, "type", ["unknown", "did you mean 'model'", "Valid choices"]),
+        ({**GOOD, "dpth": 3}, "dpth", ["has no option 'dpth'", "did you mean 'depth'"]),
+        ({**GOOD, "depth": "3"}, "depth", ["expected int"]),
+        ({**GOOD, "depth": True}, "depth", ["expected int"]),
+        ({**GOOD, "sizes": [1, "x"]}, "sizes[1]", ["expected int"]),
+        ({k: v for k, v in GOOD.items() if k != "depth"}, "depth", ["requires option 'depth'"]),
+        ({**GOOD, "head": None}, "head", ["spec is required"]),
+        ({**GOOD, "head": {"type": "linear", "channels": 4}}, "head.channels", ["derived", "must not be written"]),
+        ({**GOOD, "head": {"type": "lineer"}}, "head.type", ["did you mean 'linear'"]),
+        ({**GOOD, "head": {"type": "gate", "mode": "sofft"}}, "head.mode", ["did you mean 'soft'", "hard"]),
+        ({**GOOD, "head": {"width": 3}}, "head", ["missing 'type'", "gate", "linear"]),
+        ({**GOOD, "head": {"type": "linear", "widht": 3}}, "head.widht", ["did you mean 'width'"]),
+        ({**GOOD, "depth": 1000}, "depth", ["at most 100"]),
+    ],
+)
+def test_spec_errors_name_the_path(spec, path, words):
+    with pytest.raises(SpecError) as info:
+        WHOLES.validate(spec)
+    assert info.value.path == path
+    for word in words:
+        assert word in str(info.value)
+
+
+def test_int_widens_to_float_and_optional_accepts_null():
+    resolved = WHOLES.validate({**GOOD, "head": {"type": "linear", "scale": 2}, "tag": None})
+    assert resolved["head"]["scale"] == 2.0 and isinstance(resolved["head"]["scale"], float)
+
+
+def test_merge_rule():
+    base = {"a": {"type": "x", "p": 1, "q": 2}, "b": {"type": "y", "r": 1}, "c": 5}
+    # same type merges
+    assert merge(base, {"a": {"type": "x", "p": 9}})["a"] == {"type": "x", "p": 9, "q": 2}
+    # no type in the diff merges too
+    assert merge(base, {"a": {"q": 3}})["a"] == {"type": "x", "p": 1, "q": 3}
+    # a changed type replaces the node
+    assert merge(base, {"a": {"type": "z", "s": 1}})["a"] == {"type": "z", "s": 1}
+    # null removes the node
+    assert merge(base, {"b": None})["b"] is None
+    assert base["a"]["p"] == 1  # inputs are not modified
+
+
+def test_extends_chain_from_files(tmp_path):
+    (tmp_path / "base.yaml").write_text("type: model\ndepth: 2\nhead: {type: linear, width: 5}\n")
+    (tmp_path / "mid.yaml").write_text("extends: base.yaml\nhead: {width: 7}\nname: mid\n")
+    (tmp_path / "top.json").write_text('{"extends": "mid.yaml", "head": {"type": "gate"}}')
+    spec = load_spec(tmp_path / "top.json")
+    assert spec == {"type": "model", "depth": 2, "head": {"type": "gate"}, "name": "mid"}
+    assert WHOLES.build(spec).head.mode == "soft"
+
+
+def test_circular_extends_is_an_error(tmp_path):
+    (tmp_path / "a.yaml").write_text("extends: b.yaml\ndepth: 1\n")
+    (tmp_path / "b.yaml").write_text("extends: a.yaml\ndepth: 2\n")
+    with pytest.raises(SpecError, match="circular extends"):
+        load_spec(tmp_path / "a.yaml")
+
+
+def test_bad_files_name_the_file(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("type: [unclosed\n")
+    with pytest.raises(SpecError) as info:
+        load_spec(bad)
+    assert str(bad) in str(info.value)
+    with pytest.raises(SpecError, match="not found"):
+        load_spec(tmp_path / "missing.yaml")
+    with pytest.raises(SpecError, match="unknown preset"):
+        load_spec("clipport")
+
+
+def test_dotted_overrides():
+    spec = dict(GOOD)
+    assert parse_override("head.width=12") == (["head", "width"], 12)
+    assert parse_override("tag=null") == (["tag"], None)
+    assert parse_override("sizes=[3, 4]") == (["sizes"], [3, 4])
+    out = apply_overrides(spec, ["head.width=12", "name=big", "extra={type: gate, mode: hard}"])
+    assert out["head"] == {"type": "linear", "width": 12}
+    assert out["extra"] == {"type": "gate", "mode": "hard"}
+    # setting a type through an override replaces the node (merge rule)
+    out = apply_overrides(spec, ["head.type=gate"])
+    assert out["head"] == {"type": "gate"}
+    # mapping form
+    assert apply_overrides(spec, {"head.width": 2})["head"]["width"] == 2
+    with pytest.raises(SpecError):
+        parse_override("no-equals-sign")
+    with pytest.raises(SpecError, match="not a spec node"):
+        apply_overrides(spec, ["depth.x=1"])
+    # a misspelt override is caught by validation with its path
+    with pytest.raises(SpecError) as info:
+        WHOLES.validate(apply_overrides(spec, ["head.widht=3"]))
+    assert info.value.path == "head.widht"
+
+
+def test_registering_twice_under_one_name_is_refused():
+    with pytest.raises(ValueError, match="already registered"):
+        @PARTS.register("linear")
+        class Other:  # noqa: F841
+            def __init__(self, *, channels: Annotated[int, DERIVED]):
+                pass
+
+
+def test_positional_constructor_arguments_are_refused():
+    with pytest.raises(TypeError, match="keyword-only"):
+        @PARTS.register("positional")
+        class Positional:  # noqa: F841
+            def __init__(self, width: int = 3):
+                pass
