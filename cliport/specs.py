@@ -154,3 +154,20 @@ def load_spec(source: str | Path | Mapping, overrides: Iterable[str] | Mapping[s
 def dump_spec(spec: Mapping) -> str:
     """YAML text of a spec, keys in their natural order."""
     return yaml.safe_dump(dict(spec), sort_keys=False, default_flow_style=False)
+
+
+def without_pretrained(spec: Mapping) -> dict:
+    """A copy of ``spec`` with every ``weights`` option set to null (random initialisation).
+
+    Used for work that needs the architecture but not the pretrained values (parameter counts,
+    tests, CPU smoke runs); the result is still a valid spec.
+    """
+
+    def strip(node):
+        if isinstance(node, Mapping):
+            return {k: (None if k == "weights" else strip(v)) for k, v in node.items()}
+        if isinstance(node, list):
+            return [strip(v) for v in node]
+        return node
+
+    return strip(copy.deepcopy(dict(spec)))
