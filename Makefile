@@ -24,5 +24,9 @@ test: $(STAMP)
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -m "not slow" $(PYTEST_ARGS)
 
+# Demos -> train cliport and transporter briefly -> evaluate -> print the table (CPU, random-init encoders).
+quickstart: $(STAMP)
+	$(PY) -m cliport quickstart
+
 clean:
 	rm -rf $(VENV) build *.egg-info
