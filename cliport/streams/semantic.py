@@ -1,0 +1,242 @@
+"""Semantic streams over any vision encoder (RGB only, 'clip' normalisation by default).
+
+* ``lingunet``: the CLIPort semantic stream (CLIP-LingUNet). Encoder features
+  ``[stem, layer1, layer2, layer3, layer4]`` (channels ``c0..c4`` from ``vision.out_channels``,
+  strides 4, 4, 8, 16, 32) feed a U-Net decoder conditioned on language at the three stages
+  after the bottleneck, with optional skips and optional lateral fusions from a spatial stream.
+  ``text: null`` gives the language-free CLIP-UNet (with or without laterals).
+* ``unet_woskip``: the original ``clip_woskip`` decoder (no language, no skips).
+
+Decoder of ``lingunet`` (for RN50, c4 = 2048; L = language fusion, T = lateral fusion):
+
+====  ==========================================  ==============  ==========
+step  op                                          channels        resolution
+====  ==========================================  ==============  ==========
+1     3x3 conv (no bias), ReLU                    c4 -> c4/2      H/32
+2     L1                                          c4/2            H/32
+3     Up (+ layer3 skip), DoubleConv              -> c4/4         H/16
+4     T1 (lat 0), L2                              c4/4            H/16
+5     Up (+ layer2 skip)                          -> c4/8         H/8
+6     T2 (lat 1), L3                              c4/8            H/8
+7     Up (+ layer1 skip)                          -> c4/16        H/4
+8     T3 (lat 2)                                  c4/16           H/4
+9     ConvBlock + IdentityBlock + up x2, T4       -> 64           H/2
+10    ConvBlock + IdentityBlock + up x2, T5       -> 32           H
+11    ConvBlock + IdentityBlock + up x2, T6       -> 16           2H
+12    1x1 conv (bias)                             16 -> out       2H
+13    bilinear resize (align_corners=False)       out             H
+====  ==========================================  ==============  ==========
+"""
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from cliport.registry import DERIVED, FUSIONS, STREAMS, TEXT_ENCODERS, VISION_ENCODERS, Child
+from cliport.streams.blocks import ConvBlock, IdentityBlock, Normalize, Up, Upsample2x
+from cliport.streams.spatial import Stream, encode_language
+
+__all__ = ["LingUNet", "UNetWoSkip"]
+
+#: widths of the decoder tail (steps 9-11); they meet ResNet45_10s laterals 3..5 (128, 64, 32)
+_TAIL = (64, 32, 16)
+
+
+def _vision_channels(vision: nn.Module, owner: str) -> list[int]:
+    channels = getattr(vision, "out_channels", None)
+    if channels is None or len(channels) != 5:
+        raise ValueError(
+            f"{owner}: the vision encoder must expose out_channels for [stem, layer1..layer4] (5 entries), "
+            f"got {channels!r}"
+        )
+    return [int(c) for c in channels]
+
+
+def _features(vision: nn.Module, rgb: torch.Tensor, owner: str) -> list[torch.Tensor]:
+    feats = vision(rgb)
+    if len(feats) != 5:
+        raise ValueError(f"{owner}: the vision encoder returned {len(feats)} feature maps, expected 5")
+    return list(feats)
+
+
+def _tail_stage(cin: int, cout: int, batchnorm: bool) -> nn.Sequential:
+    return nn.Sequential(
+        ConvBlock(cin, [cout] * 3, stride=1, batchnorm=batchnorm),
+        IdentityBlock(cout, [cout] * 3, batchnorm=batchnorm),
+        Upsample2x(),
+    )
+
+
+@STREAMS.register("lingunet")
+class LingUNet(Stream):
+    """CLIP-LingUNet (semantic stream). ``[N, in, H, W]`` raw input (only RGB is used), B
+    instructions (N a multiple of B) and, when built with ``lateral_channels``, the 6 laterals
+    of a spatial stream -> ``([N, out, H, W], [])``.
+    """
+
+    takes_laterals = True
+
+    def __init__(
+        self,
+        *,
+        in_channels: Annotated[int, DERIVED],
+        out_channels: Annotated[int, DERIVED],
+        lateral_channels: Annotated[list[int] | None, DERIVED] = None,
+        vision: Annotated[dict, Child("vision_encoders")],
+        text: Annotated[dict | None, Child("text_encoders")] = None,
+        lang_fusion: Annotated[dict, Child("fusions")] = {"type": "mult"},  # noqa: B006 - read only
+        skips: bool = True,
+        lateral_fusion: Annotated[dict, Child("fusions")] = {"type": "conv_lat"},  # noqa: B006
+        batchnorm: bool = False,
+        unet_batchnorm: bool = True,
+        normalize: Literal["clip", "imagenet"] = "clip",
+    ):
+        super().__init__()
+        name = "lingunet"
+        self.in_channels = in_channels
+        self.out_channels = out_channels
+        self.skips = skips
+        self.lateral_channels = []
+        self.takes_laterals = lateral_channels is not None
+        self.normalize = Normalize(normalize, in_channels, rgb_only=True)
+        self.vision = VISION_ENCODERS.build(vision, "vision")
+        c = _vision_channels(self.vision, name)
+        self.text = TEXT_ENCODERS.build(text, "text") if text is not None else None
+        self.uses_language = self.text is not None
+
+        w0 = max(1, c[4] // 2)
+        widths = [max(1, c[4] // 4), max(1, c[4] // 8), max(1, c[4] // 16)]
+        self.conv1 = nn.Sequential(nn.Conv2d(c[4], w0, kernel_size=3, padding=1, bias=False), nn.ReLU(inplace=True))
+        skip_ch = [c[3], c[2], c[1]] if skips else [0, 0, 0]
+        ins = [w0, widths[0], widths[1]]
+        self.ups = nn.ModuleList(
+            Up(cin + s, cout, batchnorm=unet_batchnorm) for cin, s, cout in zip(ins, skip_ch, widths)
+        )
+        if self.text is not None:
+            dim = self.text.dim
+            self.lang_fusions = nn.ModuleList(
+                FUSIONS.build(lang_fusion, "lang_fusion", channels=ch, vector_dim=dim) for ch in ins
+            )
+            for f in self.lang_fusions:
+                if f.out_channels != f.channels:
+                    raise ValueError(
+                        f"{name}: lang_fusion {lang_fusion.get('type')!r} changes the channel count "
+                        f"({f.channels} -> {f.out_channels}); language fusions must keep it"
+                    )
+        else:
+            self.lang_fusions = None
+        tail_in = [widths[2], _TAIL[0], _TAIL[1]]
+        self.tail = nn.ModuleList(_tail_stage(cin, cout, batchnorm) for cin, cout in zip(tail_in, _TAIL))
+        self.conv2 = nn.Conv2d(_TAIL[2], out_channels, kernel_size=1)
+
+        if lateral_channels is not None:
+            lateral_channels = [int(v) for v in lateral_channels]
+            if len(lateral_channels) != 6:
+                raise ValueError(
+                    f"{name}: expected 6 lateral channel counts (ResNet45_10s layout), got {lateral_channels}"
+                )
+            points = widths + list(_TAIL)
+            self.lateral_fusions = nn.ModuleList(
+                FUSIONS.build(lateral_fusion, "lateral_fusion", channels=ch, lateral_channels=lat)
+                for ch, lat in zip(points, lateral_channels)
+            )
+            for ch, f in zip(points, self.lateral_fusions):
+                if getattr(f, "out_channels", ch) != ch:
+                    raise ValueError(
+                        f"{name}: lateral_fusion {lateral_fusion.get('type')!r} changes the channel count "
+                        f"({ch} -> {f.out_channels}); lateral fusions must keep it"
+                    )
+            self.expected_laterals = lateral_channels
+        else:
+            self.lateral_fusions = None
+            self.expected_laterals = None
+
+    def _lateral(self, i: int, x: torch.Tensor, laterals) -> torch.Tensor:
+        if self.lateral_fusions is None:
+            return x
+        lat = laterals[i]
+        if lat.shape[-2:] != x.shape[-2:]:
+            # Only for inputs whose sides are not multiples of 32: align the spatial stream's grid.
+            lat = F.interpolate(lat, size=x.shape[-2:], mode="bilinear", align_corners=False)
+        return self.lateral_fusions[i](x, lat)
+
+    def forward(self, x, lang=None, laterals=None):
+        self._check_input(x, laterals)
+        if self.lateral_fusions is not None:
+            if laterals is None or len(laterals) != 6:
+                raise ValueError(
+                    "lingunet: built with lateral fusions; pass the 6 laterals of the spatial stream, got "
+                    + ("none" if laterals is None else f"{len(laterals)}")
+                )
+        l = encode_language(self.text, lang, x, "lingunet") if self.text is not None else None  # noqa: E741
+        feats = _features(self.vision, self.normalize(x), "lingunet")
+        skips = [feats[3], feats[2], feats[1]]
+        h = self.conv1(feats[4].to(self.conv1[0].weight.dtype) if not torch.is_autocast_enabled(x.device.type)
+                       else feats[4])
+        for i, up in enumerate(self.ups):
+            if self.lang_fusions is not None:
+                h = self.lang_fusions[i](h, l)
+            h = up(h, skips[i]) if self.skips else up(h, None, skips[i].shape[-2:])
+            h = self._lateral(i, h, laterals)
+        for j, stage in enumerate(self.tail):
+            h = self._lateral(3 + j, stage(h), laterals)
+        out = self.conv2(h)
+        out = F.interpolate(out, size=x.shape[-2:], mode="bilinear", align_corners=False)
+        return out, []
+
+
+@STREAMS.register("unet_woskip")
+class UNetWoSkip(Stream):
+    """The original ``clip_woskip`` decoder: no language, no skips, no laterals.
+
+    layer4 (c4 @ H/32) -> 3x3 conv c4 -> c4/2, ReLU, up -> [Conv+Identity] x2 stages to c4/4,
+    c4/16, 64, 32 (each followed by up x2) -> 1x1 conv -> resize to H x W.
+    """
+
+    def __init__(
+        self,
+        *,
+        in_channels: Annotated[int, DERIVED],
+        out_channels: Annotated[int, DERIVED],
+        vision: Annotated[dict, Child("vision_encoders")],
+        batchnorm: bool = False,
+        normalize: Literal["clip", "imagenet"] = "clip",
+    ):
+        super().__init__()
+        self.in_channels = in_channels
+        self.out_channels = out_channels
+        self.lateral_channels = []
+        self.normalize = Normalize(normalize, in_channels, rgb_only=True)
+        self.vision = VISION_ENCODERS.build(vision, "vision")
+        c = _vision_channels(self.vision, "unet_woskip")
+        w0 = max(1, c[4] // 2)
+        widths = [max(1, c[4] // 4), max(1, c[4] // 16), 64, 32]
+        layers: list[nn.Module] = [
+            nn.Conv2d(c[4], w0, kernel_size=3, padding=1, bias=False),
+            nn.ReLU(inplace=True),
+            Upsample2x(),
+        ]
+        cin = w0
+        for cout in widths:
+            layers += [
+                ConvBlock(cin, [cout] * 3, batchnorm=batchnorm),
+                IdentityBlock(cout, [cout] * 3, batchnorm=batchnorm),
+                ConvBlock(cout, [cout] * 3, batchnorm=batchnorm),
+                IdentityBlock(cout, [cout] * 3, batchnorm=batchnorm),
+                Upsample2x(),
+            ]
+            cin = cout
+        layers.append(nn.Conv2d(cin, out_channels, kernel_size=1))
+        self.decoder = nn.Sequential(*layers)
+
+    def forward(self, x, lang=None, laterals=None):
+        self._check_input(x, laterals)
+        feats = _features(self.vision, self.normalize(x), "unet_woskip")
+        h = feats[4]
+        if not torch.is_autocast_enabled(x.device.type):
+            h = h.to(self.decoder[0].weight.dtype)
+        out = self.decoder(h)
+        return F.interpolate(out, size=x.shape[-2:], mode="bilinear", align_corners=False), []
