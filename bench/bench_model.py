@@ -1,0 +1,209 @@
+"""Training and inference speed, peak memory and the compute floor of each preset.
+
+Prints one JSON line per configuration. Each configuration runs in a fresh subprocess so that
+its peak resident memory is its own. Random weights (no downloads).
+
+    python bench/bench_model.py                                  # cliport and transporter, B = 1, 4, 8
+    python bench/bench_model.py --presets cliport --batch 1 --dtype bf16 --channels-last
+    python bench/bench_model.py --presets all --batch 1 --iters 3
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+
+import torch
+
+H, W = 320, 160
+
+
+def device_name(device: torch.device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    return platform.processor() or platform.machine()
+
+
+def matmul_throughput(device: torch.device, dtype: torch.dtype, n: int = 2048, reps: int = 10) -> float:
+    """Measured dense matmul FLOP/s on this device and dtype (the compute floor's denominator)."""
+    a = torch.randn(n, n, device=device, dtype=dtype)
+    b = torch.randn(n, n, device=device, dtype=dtype)
+    for _ in range(3):
+        a @ b
+    sync(device)
+    start = time.perf_counter()
+    for _ in range(reps):
+        a @ b
+    sync(device)
+    return 2 * n**3 * reps / (time.perf_counter() - start)
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def make_batch(goal_kind: str, batch_size: int, device: torch.device, seed: int = 0) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    image = torch.cat([torch.rand(batch_size, 3, H, W, generator=g) * 255,
+                       (torch.rand(batch_size, 1, H, W, generator=g) * 0.1).expand(-1, 3, -1, -1)], 1)
+    batch = {
+        "image": image.to(device),
+        "pick": torch.randint(40, 120, (batch_size, 2), generator=g).to(device),
+        "pick_theta": torch.zeros(batch_size, device=device),
+        "place": torch.randint(40, 120, (batch_size, 2), generator=g).to(device),
+        "place_theta": (torch.rand(batch_size, generator=g) * 6.28).to(device),
+    }
+    if goal_kind == "language":
+        batch["goal"] = [f"put the red block number {i} in a blue bowl" for i in range(batch_size)]
+    elif goal_kind == "image":
+        batch["goal"] = batch["image"].flip(-1).contiguous()
+    return batch
+
+
+def peak_memory_bytes(device: torch.device) -> int:
+    if device.type == "cuda":
+        return torch.cuda.max_memory_allocated(device)
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # Linux reports KiB
+
+
+def run_one(args) -> dict:
+    import cliport
+    from cliport.specs import load_spec, without_pretrained
+
+    torch.manual_seed(0)
+    device = torch.device(args.device)
+    if device.type == "cpu":
+        torch.set_num_threads(args.threads)
+    dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[args.dtype]
+    overrides = list(args.set or [])
+    policy = cliport.create_policy(without_pretrained(load_spec(args.preset, overrides))).to(device)
+    if args.channels_last:
+        policy = policy.to(memory_format=torch.channels_last)
+    optimizer = torch.optim.Adam(policy.trainable_parameters(), lr=1e-4)
+    batch = make_batch(policy.goal_kind, args.batch, device)
+    goal = batch.get("goal")
+
+    def autocast():
+        if dtype is None:
+            return torch.autocast(device.type, enabled=False)
+        return torch.autocast(device.type, dtype=dtype)
+
+    def timed(fn):
+        sync(device)
+        start = time.perf_counter()
+        out = fn()
+        sync(device)
+        return out, time.perf_counter() - start
+
+    result = {
+        "bench": "model", "mode": args.mode, "preset": args.preset, "batch": args.batch, "dtype": args.dtype,
+        "channels_last": args.channels_last, "threads": torch.get_num_threads(), "device": device_name(device),
+        "torch": torch.__version__, "cliport": cliport.__version__, "overrides": overrides,
+    }
+    if args.mode == "train":
+        policy.train()
+        split = {"pick_fwd": [], "pick_bwd": [], "place_fwd": [], "place_bwd": [], "step": [], "iter": []}
+        losses = []
+        for it in range(args.warmup + args.iters):
+            start = time.perf_counter()
+            optimizer.zero_grad(set_to_none=True)
+            with autocast():
+                pick_loss, t_pf = timed(lambda: policy.pick.loss(batch["image"], goal, batch["pick"], batch["pick_theta"]))
+            _, t_pb = timed(lambda: pick_loss.backward())
+            with autocast():
+                place_loss, t_qf = timed(lambda: policy.place.loss(batch["image"], goal, batch["place"],
+                                                                   batch["place_theta"], pivot=batch["pick"]))
+            _, t_qb = timed(lambda: place_loss.backward())
+            _, t_s = timed(lambda: optimizer.step())
+            total = time.perf_counter() - start
+            losses.append(float(pick_loss) + float(place_loss))
+            if it >= args.warmup:
+                for key, value in zip(split, (t_pf, t_pb, t_qf, t_qb, t_s, total)):
+                    split[key].append(value)
+        med = {k: statistics.median(v) for k, v in split.items()}
+        result.update({
+            "seconds_per_iter": med["iter"], "iters_per_second": 1 / med["iter"],
+            "samples_per_second": args.batch / med["iter"],
+            "split_seconds": {k: round(v, 4) for k, v in med.items() if k != "iter"},
+            "losses": [round(x, 6) for x in losses],
+        })
+        if args.floor:
+            from torch.utils.flop_counter import FlopCounterMode
+
+            optimizer.zero_grad(set_to_none=True)
+            with FlopCounterMode(display=False) as counter:
+                with autocast():
+                    loss = policy.loss(batch)["total"]
+                loss.backward()
+            flops = counter.get_total_flops()
+            mm = matmul_throughput(device, dtype or torch.float32)
+            result.update({"flops_per_iter": flops, "matmul_flops_per_second": mm,
+                           "floor_seconds": flops / mm, "multiple_of_floor": med["iter"] / (flops / mm)})
+    else:
+        policy.eval()
+        obs = batch["image"]
+        lat = []
+        for it in range(args.warmup + args.iters):
+            with autocast():
+                _, t = timed(lambda: policy.act(obs if args.batch > 1 else obs[0], goal if args.batch > 1 else
+                                                (goal[0] if isinstance(goal, list) else
+                                                 (goal[0] if torch.is_tensor(goal) else None))))
+            if it >= args.warmup:
+                lat.append(t)
+        med = statistics.median(lat)
+        result.update({"seconds_per_act": med, "acts_per_second": args.batch / med})
+    result["peak_memory_bytes"] = peak_memory_bytes(device)
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--presets", nargs="+", default=["cliport", "transporter"])
+    parser.add_argument("--batch", nargs="+", type=int, default=[1, 4, 8])
+    parser.add_argument("--modes", nargs="+", default=["train", "act"], choices=["train", "act"])
+    parser.add_argument("--dtype", default="fp32", choices=["fp32", "bf16", "fp16"])
+    parser.add_argument("--channels-last", action="store_true")
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument("--iters", type=int, default=5)
+    parser.add_argument("--floor", action="store_true", help="also count FLOPs and compare with matmul speed")
+    parser.add_argument("--set", action="append", help="dotted spec override (repeatable)")
+    parser.add_argument("--one", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--preset", help=argparse.SUPPRESS)
+    parser.add_argument("--mode", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.one:
+        args.batch = args.batch[0]
+        print(json.dumps(run_one(args)), flush=True)
+        return
+    if args.presets == ["all"]:
+        import cliport
+
+        args.presets = cliport.list_presets()
+    for preset in args.presets:
+        for mode in args.modes:
+            for batch in args.batch:
+                cmd = [sys.executable, __file__, "--one", "--preset", preset, "--mode", mode, "--batch", str(batch),
+                       "--dtype", args.dtype, "--device", args.device, "--threads", str(args.threads),
+                       "--warmup", str(args.warmup), "--iters", str(args.iters)]
+                cmd += ["--channels-last"] * args.channels_last + ["--floor"] * (args.floor and mode == "train")
+                for item in args.set or []:
+                    cmd += ["--set", item]
+                proc = subprocess.run(cmd, capture_output=True, text=True)
+                if proc.returncode != 0:
+                    print(json.dumps({"bench": "model", "preset": preset, "mode": mode, "batch": batch,
+                                      "error": proc.stderr.strip().splitlines()[-1:]}), flush=True)
+                else:
+                    print(proc.stdout.strip().splitlines()[-1], flush=True)
+
+
+if __name__ == "__main__":
+    main()
