@@ -1,0 +1,303 @@
+"""Training checkpoints: one folder per saved step, written atomically.
+
+Layout of ``RUN/checkpoints/``::
+
+    step-0001000/
+        weights.safetensors   trainable weights (written by ``cliport.save``)
+        spec.json             the resolved spec (written by ``cliport.save``)
+        optimizer.safetensors optimizer tensors (Adam moments, step counters)
+        optimizer.json        the rest of the optimizer state (hyper-parameters, layout)
+        state.json            step, RNG states, training arguments
+        manifest.json         size and SHA-256 of every other file; written last
+    last                      text file naming the newest complete folder
+
+A checkpoint folder is first written as ``.tmp-step-...`` and renamed when complete, so a
+folder named ``step-...`` is always whole. ``manifest.json`` lets :func:`verify` name the file
+that was damaged afterwards.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = [
+    "CheckpointError",
+    "atomic_write_bytes",
+    "atomic_write_json",
+    "read_json",
+    "step_dirname",
+    "list_checkpoints",
+    "resolve",
+    "verify",
+    "save_checkpoint",
+    "load_training_state",
+    "optimizer_to_files",
+    "optimizer_from_files",
+    "torch_rng_to_json",
+    "torch_rng_from_json",
+]
+
+STEP_RE = re.compile(r"^step-(\d{7,})$")
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is missing, incomplete or damaged. The message names the file."""
+
+
+# ----------------------------------------------------------------------------- atomic files
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:  # pragma: no cover - platforms without directory fds
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # pragma: no cover
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` via a temporary file in the same folder, fsync, rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f".tmp-{path.name}-{os.getpid()}"
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=False) + "\n").encode())
+
+
+def read_json(path: str | os.PathLike) -> Any:
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: file not found") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{path}: not valid JSON ({e})") from None
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+# ----------------------------------------------------------------------------- RNG states
+
+
+def torch_rng_to_json(state: torch.Tensor) -> list[int]:
+    return state.to(torch.uint8).tolist()
+
+
+def torch_rng_from_json(values: list[int]) -> torch.Tensor:
+    return torch.tensor(values, dtype=torch.uint8)
+
+
+# ----------------------------------------------------------------------------- optimizer
+
+
+def optimizer_to_files(optimizer: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict]:
+    """Split ``optimizer.state_dict()`` into named tensors (for safetensors) and JSON data."""
+    sd = optimizer.state_dict()
+    tensors: dict[str, torch.Tensor] = {}
+    state_meta: dict[str, dict] = {}
+    for idx, entry in sd["state"].items():
+        meta = {}
+        for name, value in entry.items():
+            if isinstance(value, torch.Tensor):
+                tensors[f"state.{idx}.{name}"] = value.detach().cpu().contiguous()
+                meta[name] = {"tensor": f"state.{idx}.{name}"}
+            else:
+                meta[name] = {"value": value}
+        state_meta[str(idx)] = meta
+    return tensors, {"type": type(optimizer).__name__, "param_groups": sd["param_groups"], "state": state_meta}
+
+
+def optimizer_from_files(meta: dict, tensors: dict[str, torch.Tensor], where: str) -> dict:
+    """Rebuild an optimizer state dict from :func:`optimizer_to_files` output."""
+    try:
+        state = {}
+        for idx, entry in meta["state"].items():
+            restored = {}
+            for name, spec in entry.items():
+                if "tensor" in spec:
+                    key = spec["tensor"]
+                    if key not in tensors:
+                        raise CheckpointError(f"{where}: optimizer tensor {key!r} is missing")
+                    restored[name] = tensors[key]
+                else:
+                    restored[name] = spec["value"]
+            state[int(idx)] = restored
+        return {"state": state, "param_groups": meta["param_groups"]}
+    except (KeyError, TypeError, AttributeError) as e:
+        raise CheckpointError(f"{where}: malformed optimizer state ({e!r})") from None
+
+
+# ----------------------------------------------------------------------------- folders
+
+
+def step_dirname(step: int) -> str:
+    return f"step-{int(step):07d}"
+
+
+def list_checkpoints(run_dir: str | os.PathLike) -> list[tuple[int, Path]]:
+    """Complete checkpoints of a run, sorted by step: ``[(step, folder), ...]``."""
+    ckdir = Path(run_dir) / "checkpoints"
+    if not ckdir.is_dir():
+        return []
+    out = []
+    for child in ckdir.iterdir():
+        m = STEP_RE.match(child.name)
+        if m and child.is_dir():
+            out.append((int(m.group(1)), child))
+    return sorted(out)
+
+
+def resolve(run_dir: str | os.PathLike, which: str | int = "last") -> list[tuple[int, Path]]:
+    """Checkpoints named by ``which``: ``last``, ``all``, a step number, or ``best`` (see
+    :func:`cliport.evaluate.best_checkpoint`, which needs validation results; not handled here)."""
+    run_dir = Path(run_dir)
+    ckpts = list_checkpoints(run_dir)
+    if not ckpts:
+        raise CheckpointError(f"{run_dir / 'checkpoints'}: no checkpoints found")
+    if which == "all":
+        return ckpts
+    if which == "last":
+        pointer = run_dir / "checkpoints" / "last"
+        if pointer.is_file():
+            name = pointer.read_text().strip()
+            m = STEP_RE.match(name)
+            if m and (run_dir / "checkpoints" / name).is_dir():
+                return [(int(m.group(1)), run_dir / "checkpoints" / name)]
+        return [ckpts[-1]]
+    try:
+        step = int(which)
+    except (TypeError, ValueError):
+        raise CheckpointError(
+            f"checkpoint {which!r}: expected 'last', 'all', 'best' or a step number") from None
+    for s, path in ckpts:
+        if s == step:
+            return [(s, path)]
+    have = ", ".join(str(s) for s, _ in ckpts)
+    raise CheckpointError(f"{run_dir / 'checkpoints'}: no checkpoint at step {step} (have {have})")
+
+
+def verify(folder: str | os.PathLike) -> dict:
+    """Check every file against ``manifest.json``; raise :class:`CheckpointError` naming the
+    first damaged file. Returns the manifest."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise CheckpointError(f"{folder}: checkpoint folder not found")
+    manifest = read_json(folder / "manifest.json")
+    files = manifest.get("files") if isinstance(manifest, dict) else None
+    if not isinstance(files, dict):
+        raise CheckpointError(f"{folder / 'manifest.json'}: field 'files' missing or not a mapping")
+    for name, info in files.items():
+        path = folder / name
+        if not path.is_file():
+            raise CheckpointError(f"{path}: file listed in the manifest is missing")
+        size = path.stat().st_size
+        if size != info.get("size"):
+            raise CheckpointError(
+                f"{path}: damaged checkpoint file (size {size} bytes, manifest says {info.get('size')})")
+        if _sha256(path) != info.get("sha256"):
+            raise CheckpointError(f"{path}: damaged checkpoint file (SHA-256 does not match the manifest)")
+    return manifest
+
+
+def save_checkpoint(run_dir: str | os.PathLike, step: int, policy, optimizer: torch.optim.Optimizer,
+                    state: dict) -> Path:
+    """Write a complete checkpoint for ``step`` and point ``last`` at it. Returns the folder.
+
+    ``state`` is JSON data (RNG states, arguments); ``step`` is added to it.
+    """
+    import cliport  # the policy library: cliport.save(policy, folder)
+    from safetensors.torch import save_file
+
+    ckdir = Path(run_dir) / "checkpoints"
+    ckdir.mkdir(parents=True, exist_ok=True)
+    final = ckdir / step_dirname(step)
+    tmp = ckdir / f".tmp-{step_dirname(step)}-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    cliport.save(policy, tmp)
+    tensors, meta = optimizer_to_files(optimizer)
+    save_file(tensors, str(tmp / "optimizer.safetensors"))
+    (tmp / "optimizer.json").write_text(json.dumps(meta, indent=1))
+    (tmp / "state.json").write_text(json.dumps({"step": int(step), **state}))
+    files = {}
+    for p in sorted(tmp.iterdir()):
+        if p.is_file():
+            with open(p, "rb") as f:
+                os.fsync(f.fileno())
+            files[p.name] = {"size": p.stat().st_size, "sha256": _sha256(p)}
+    (tmp / "manifest.json").write_text(json.dumps({"step": int(step), "files": files}, indent=1))
+    with open(tmp / "manifest.json", "rb") as f:
+        os.fsync(f.fileno())
+    _fsync_dir(tmp)
+    if final.exists():  # an earlier run saved this step: replace it whole
+        old = ckdir / f".old-{final.name}-{os.getpid()}"
+        os.replace(final, old)
+        os.replace(tmp, final)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, final)
+    _fsync_dir(ckdir)
+    atomic_write_bytes(ckdir / "last", (final.name + "\n").encode())
+    return final
+
+
+def load_training_state(folder: str | os.PathLike) -> dict:
+    """Verify a checkpoint and read what resuming needs: ``state`` (state.json), the optimizer
+    state dict, and the folder (for ``cliport.load``)."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    folder = Path(folder)
+    verify(folder)
+    state = read_json(folder / "state.json")
+    meta = read_json(folder / "optimizer.json")
+    try:
+        tensors = load_file(str(folder / "optimizer.safetensors"))
+    except (SafetensorError, OSError, ValueError) as e:
+        raise CheckpointError(f"{folder / 'optimizer.safetensors'}: cannot read ({e})") from None
+    return {"state": state, "optimizer": optimizer_from_files(meta, tensors, str(folder / "optimizer.json")),
+            "folder": folder}
+
+
+def numpy_state_to_json(gen: np.random.Generator) -> dict:
+    return gen.bit_generator.state
+
+
+def numpy_generator_from_json(state: dict, where: str) -> np.random.Generator:
+    try:
+        name = state["bit_generator"]
+        bitgen = getattr(np.random, name)()
+        bitgen.state = state
+    except (KeyError, TypeError, AttributeError, ValueError) as e:
+        raise CheckpointError(f"{where}: malformed numpy generator state ({e!r})") from None
+    return np.random.Generator(bitgen)

@@ -1,0 +1,464 @@
+"""Training: ``cliport train`` and :func:`train`.
+
+Iteration-based training with Adam (lr 1e-4) over the policy's trainable parameters, the paper's
+checkpoint steps, exact resume, TensorBoard + ``metrics.jsonl`` logging, optional bf16/fp16
+autocast, and data-parallel training over ``torchrun`` processes.
+
+Data sampling is a pure function of ``(seed, step, sample index)``: sample ``j`` of the global
+batch at step ``t`` is drawn with ``numpy.random.default_rng([seed, t, j])``. Resuming therefore
+needs only the step counter, and with ``W`` processes rank ``r`` draws samples
+``j = r*B .. r*B+B-1`` of the global batch of ``W*B``, so ``W`` processes at batch ``B`` see
+exactly the samples of one process at batch ``W*B``.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+
+from cliport import checkpoint as ckpt
+
+__all__ = ["SAVE_STEPS", "save_steps_for", "train", "main", "TrainResult", "sample_seeds"]
+
+#: The original's checkpoint steps (REFERENCE D.2); truncated to the run's length.
+SAVE_STEPS = (1000, 2000, 3000, 4000, 5000, 7000, 10000, 20000, 40000, 80000, 120000, 160000,
+              200000, 300000, 400000, 500000, 600000, 800000, 1000000, 1200000)
+LR = 1e-4
+
+
+def save_steps_for(steps: int, given: Sequence[int] | None = None) -> list[int]:
+    """Checkpoint steps of a run of ``steps`` iterations: the given list (or the paper's),
+    truncated to ``steps``, plus ``steps`` itself so the final weights are always saved."""
+    base = SAVE_STEPS if given is None else given
+    out = sorted({int(s) for s in base if 0 < int(s) <= steps} | {int(steps)})
+    return out
+
+
+def sample_seeds(seed: int, step: int, global_batch: int, rank: int = 0, world: int = 1) -> list[list[int]]:
+    """Seed words for this rank's samples of step ``step`` (1-based)."""
+    per_rank = global_batch // world
+    return [[int(seed), int(step), j] for j in range(rank * per_rank, (rank + 1) * per_rank)]
+
+
+# ----------------------------------------------------------------------------- distributed
+
+
+@dataclass
+class _Dist:
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+    initialized_here: bool = False
+
+    @property
+    def enabled(self) -> bool:
+        return self.world > 1
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def _init_distributed(device: str | None) -> _Dist:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return _Dist()
+    import torch.distributed as dist
+
+    rank = int(os.environ["RANK"])
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    here = False
+    if not dist.is_initialized():
+        use_cuda = torch.cuda.is_available() and (device is None or str(device).startswith("cuda"))
+        backend = "nccl" if use_cuda else "gloo"
+        if use_cuda:
+            torch.cuda.set_device(local_rank)
+        dist.init_process_group(backend=backend, init_method="env://")
+        here = True
+    return _Dist(rank=rank, world=dist.get_world_size(), local_rank=local_rank, initialized_here=here)
+
+
+def _allreduce_grads(params: list[torch.nn.Parameter], world: int) -> None:
+    """Average gradients over ranks in one flat buffer (what DDP's reducer does).
+
+    ``Policy.loss`` is not ``forward``, so the DDP wrapper's hooks would not be prepared; the
+    explicit all-reduce gives the same result. Parameters without a gradient count as zero.
+    """
+    import torch.distributed as dist
+
+    grads = []
+    for p in params:
+        if p.grad is None:
+            p.grad = torch.zeros_like(p)
+        grads.append(p.grad)
+    flat = torch.cat([g.reshape(-1).float() for g in grads])
+    dist.all_reduce(flat)
+    flat /= world
+    offset = 0
+    for g in grads:
+        n = g.numel()
+        g.copy_(flat[offset:offset + n].view_as(g))
+        offset += n
+
+
+def _allreduce_mean(values: torch.Tensor, world: int) -> torch.Tensor:
+    import torch.distributed as dist
+
+    values = values.clone()
+    dist.all_reduce(values)
+    return values / world
+
+
+# ----------------------------------------------------------------------------- data
+
+
+def open_training_data(task: str, n_demos: int, data_dir: str | os.PathLike, seed: int,
+                       batch_workers: int = 0):
+    """The training sampler of ``cliport.data`` for ``task`` (a task or a multi-task group)."""
+    from cliport import data
+
+    return data.TrainSampler(task, n_demos=n_demos, root=data_dir, seed=seed)
+
+
+class _Batches:
+    """Yields the collated batch of each step, optionally with worker processes."""
+
+    def __init__(self, sampler, seed: int, global_batch: int, dist_info: _Dist, workers: int):
+        self.sampler = sampler
+        self.seed = seed
+        self.global_batch = global_batch
+        self.dist = dist_info
+        self.workers = workers
+
+    def get(self, step: int) -> dict:
+        seeds = sample_seeds(self.seed, step, self.global_batch, self.dist.rank, self.dist.world)
+        return self.sampler.batch(seeds)
+
+    def iterate(self, first_step: int, last_step: int):
+        if self.workers <= 0:
+            for step in range(first_step, last_step + 1):
+                yield step, self.get(step)
+            return
+        loader = torch.utils.data.DataLoader(
+            _StepDataset(self, first_step, last_step), batch_size=None, shuffle=False,
+            num_workers=self.workers, persistent_workers=False, prefetch_factor=2)
+        for step, batch in zip(range(first_step, last_step + 1), loader):
+            yield step, batch
+
+
+class _StepDataset(torch.utils.data.Dataset):
+    def __init__(self, batches: _Batches, first: int, last: int):
+        self.batches, self.first, self.last = batches, first, last
+
+    def __len__(self):
+        return self.last - self.first + 1
+
+    def __getitem__(self, i):
+        return self.batches.get(self.first + i)
+
+
+# ----------------------------------------------------------------------------- logging
+
+
+class _Logger:
+    def __init__(self, out: Path, resume_step: int, enabled: bool, tensorboard: bool = True):
+        self.enabled = enabled
+        self.path = out / "metrics.jsonl"
+        self.writer = None
+        if not enabled:
+            return
+        out.mkdir(parents=True, exist_ok=True)
+        # Keep only the lines up to the resumed step, so a resumed run has no duplicates.
+        kept = []
+        if self.path.exists():
+            for line in self.path.read_text().splitlines():
+                try:
+                    rec = json.loads(line)
+                except json.JSONDecodeError:
+                    continue  # a torn last line from an interrupted run
+                if isinstance(rec, dict) and int(rec.get("step", 0)) <= resume_step:
+                    kept.append(line)
+        ckpt.atomic_write_bytes(self.path, ("".join(k + "\n" for k in kept)).encode())
+        self.file = open(self.path, "a")
+        if tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError:  # pragma: no cover - tensorboard is an optional extra
+                SummaryWriter = None
+            if SummaryWriter is not None:
+                self.writer = SummaryWriter(str(out / "tensorboard"), purge_step=resume_step + 1)
+
+    def log(self, step: int, values: dict[str, float]) -> None:
+        if not self.enabled:
+            return
+        self.file.write(json.dumps({"step": step, **values}) + "\n")
+        self.file.flush()
+        if self.writer is not None:
+            for k, v in values.items():
+                self.writer.add_scalar(f"train/{k}", v, step)
+
+    def close(self) -> None:
+        if not self.enabled:
+            return
+        self.file.flush()
+        os.fsync(self.file.fileno())
+        self.file.close()
+        if self.writer is not None:
+            self.writer.close()
+
+
+# ----------------------------------------------------------------------------- training
+
+
+@dataclass
+class TrainResult:
+    run_dir: Path
+    steps: int
+    resumed_from: int
+    checkpoints: list[int]
+    losses: list[dict] = field(default_factory=list)  # the steps run in this call
+
+
+def _autocast(amp: str | None, device: torch.device):
+    if amp in (None, "", "none", "fp32"):
+        return contextlib.nullcontext()
+    dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(amp)
+    if dtype is None:
+        raise ValueError(f"--amp: expected bf16, fp16 or none, got {amp!r}")
+    return torch.autocast(device_type=device.type, dtype=dtype)
+
+
+def build_policy(spec: dict, seed: int):
+    """Create the policy with its initial weights drawn from a generator seeded by ``seed``."""
+    import cliport
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return cliport.create_policy(spec)
+
+
+def _resolve_spec(preset: str | dict, overrides: dict | Sequence[str] | None):
+    import cliport
+
+    if isinstance(preset, dict):
+        return cliport.load_spec(preset, overrides) if overrides else preset
+    return cliport.load_spec(preset, overrides)
+
+
+def _check_run_args(run_dir: Path, args: dict) -> None:
+    path = run_dir / "run.json"
+    if not path.exists():
+        return
+    old = ckpt.read_json(path)
+    keys = ("task", "n_demos", "batch_size", "seed", "spec")
+    diff = [k for k in keys if old.get(k) != args.get(k)]
+    if diff:
+        raise ValueError(
+            f"{path}: this run folder was started with different settings ({', '.join(diff)}); "
+            "use a new --out folder or the same settings to resume")
+
+
+def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.PathLike, *,
+          batch_size: int = 1, overrides: dict | Sequence[str] | None = None,
+          data_dir: str | os.PathLike | None = None, seed: int = 0,
+          save_steps: Sequence[int] | None = None, amp: str | None = None, workers: int = 0,
+          device: str | None = None, progress: bool = True, log_every: int = 1,
+          sampler=None, stop_after: int | None = None) -> TrainResult:
+    """Train ``preset`` on ``task`` with ``demos`` demonstrations for ``steps`` iterations.
+
+    ``batch_size`` is per process; with ``torchrun`` the global batch is ``world * batch_size``.
+    The run resumes from ``out/checkpoints/last`` if present. ``sampler`` replaces the
+    ``cliport.data`` sampler (an object with ``batch(seed_words) -> batch dict``).
+    ``stop_after`` stops (after checkpointing) at that step, to simulate an interruption.
+    """
+    import cliport
+
+    run_dir = Path(out)
+    dist_info = _init_distributed(device)
+    if device is None:
+        dev = torch.device(f"cuda:{dist_info.local_rank}" if torch.cuda.is_available() else "cpu")
+    else:
+        dev = torch.device(device)
+    if steps < 1:
+        raise ValueError(f"steps must be at least 1, got {steps}")
+    if batch_size < 1:
+        raise ValueError(f"batch size must be at least 1, got {batch_size}")
+    global_batch = batch_size * dist_info.world
+    spec = _resolve_spec(preset, overrides)
+    data_dir = Path(data_dir) if data_dir is not None else run_dir.parent / "data"
+    run_args = {"preset": preset if isinstance(preset, str) else None, "task": task, "n_demos": int(demos),
+                "batch_size": int(global_batch), "seed": int(seed), "spec": spec, "steps": int(steps),
+                "data_dir": str(data_dir), "amp": amp, "world_size": dist_info.world}
+    _check_run_args(run_dir, run_args)
+    checkpoint_steps = save_steps_for(steps, save_steps)
+
+    # Model and optimizer, then resume.
+    resume_step = 0
+    existing = ckpt.list_checkpoints(run_dir)
+    if existing:
+        (resume_step, folder), = ckpt.resolve(run_dir, "last")
+        loaded = ckpt.load_training_state(folder)
+        policy = cliport.load(folder)
+        state = loaded["state"]
+    else:
+        policy = build_policy(spec, seed)
+        state = None
+    policy.to(dev)
+    policy.train()
+    params = list(policy.trainable_parameters())
+    # The original keeps one Adam for the attention (pick) parameters and one for the transport
+    # (place) parameters. Adam is per-parameter, and the two sets are disjoint, so a single Adam
+    # over both equals the pair exactly.
+    optimizer = torch.optim.Adam(params, lr=LR)
+    if state is not None:
+        try:
+            optimizer.load_state_dict(loaded["optimizer"])
+        except (ValueError, KeyError, RuntimeError) as e:
+            raise ckpt.CheckpointError(f"{folder / 'optimizer.json'}: does not match the policy ({e})") from None
+        torch.set_rng_state(ckpt.torch_rng_from_json(state["rng"]["torch"]))
+        if torch.cuda.is_available() and state["rng"].get("cuda") is not None and dev.type == "cuda":
+            torch.cuda.set_rng_state(ckpt.torch_rng_from_json(state["rng"]["cuda"]), dev)
+    else:
+        torch.manual_seed(seed + 1_000_003 * dist_info.rank)
+    scaler = torch.amp.GradScaler(dev.type, enabled=(amp == "fp16"))
+    if state is not None and state.get("grad_scaler") and amp == "fp16":
+        scaler.load_state_dict(state["grad_scaler"])
+
+    if dist_info.main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        ckpt.atomic_write_json(run_dir / "run.json", run_args)
+    result = TrainResult(run_dir=run_dir, steps=steps, resumed_from=resume_step,
+                         checkpoints=[s for s, _ in existing])
+    if resume_step >= steps:
+        return result
+
+    if sampler is None:
+        sampler = open_training_data(task, demos, data_dir, seed)
+    batches = _Batches(sampler, seed, global_batch, dist_info, workers)
+    logger = _Logger(run_dir, resume_step, enabled=dist_info.main)
+    last_step = steps if stop_after is None else min(steps, stop_after)
+    bar = None
+    if progress and dist_info.main:
+        from tqdm import tqdm
+
+        bar = tqdm(total=steps, initial=resume_step, desc=f"train {task}", unit="it", dynamic_ncols=True)
+    try:
+        for step, batch in batches.iterate(resume_step + 1, last_step):
+            with _autocast(amp, dev):
+                losses = policy.loss(batch)
+            total = losses["total"]
+            if not torch.isfinite(total.detach()):
+                raise FloatingPointError(f"step {step}: the loss is {total.item()} (pick "
+                                         f"{losses['pick'].item()}, place {losses['place'].item()})")
+            optimizer.zero_grad(set_to_none=True)
+            scaler.scale(total.float()).backward()
+            if dist_info.enabled:
+                _allreduce_grads(params, dist_info.world)
+            scaler.step(optimizer)
+            scaler.update()
+            values = torch.stack([losses["pick"].detach().float(), losses["place"].detach().float(),
+                                  total.detach().float()])
+            if dist_info.enabled:
+                values = _allreduce_mean(values, dist_info.world)
+            record = {"pick": float(values[0]), "place": float(values[1]), "total": float(values[2])}
+            result.losses.append({"step": step, **record})
+            if step % log_every == 0 or step in checkpoint_steps:
+                logger.log(step, {**record, "lr": LR})
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(pick=f"{record['pick']:.3f}", place=f"{record['place']:.3f}")
+            if step in checkpoint_steps or step == last_step:
+                if step in checkpoint_steps or stop_after is not None:
+                    _save(run_dir, step, policy, optimizer, scaler, dev, dist_info, amp)
+                    result.checkpoints.append(step)
+    finally:
+        if bar is not None:
+            bar.close()
+        logger.close()
+        if dist_info.initialized_here:
+            import torch.distributed as dist
+
+            dist.barrier()
+            dist.destroy_process_group()
+    return result
+
+
+def _save(run_dir, step, policy, optimizer, scaler, dev, dist_info, amp):
+    if dist_info.enabled:
+        import torch.distributed as dist
+
+        dist.barrier()
+    if dist_info.main:
+        rng = {"torch": ckpt.torch_rng_to_json(torch.get_rng_state()),
+               "cuda": ckpt.torch_rng_to_json(torch.cuda.get_rng_state(dev)) if dev.type == "cuda" else None,
+               "sampler": {"kind": "stateless", "rule": "numpy.random.default_rng([seed, step, index])",
+                           "next_step": step + 1}}
+        state = {"rng": rng, "grad_scaler": scaler.state_dict() if amp == "fp16" else None}
+        ckpt.save_checkpoint(run_dir, step, policy, optimizer, state)
+    if dist_info.enabled:
+        import torch.distributed as dist
+
+        dist.barrier()
+
+
+# ----------------------------------------------------------------------------- command line
+
+
+def _parse_sets(values: Sequence[str]) -> list[str]:
+    for v in values:
+        if "=" not in v:
+            raise SystemExit(f"--set {v!r}: expected key=value")
+    return list(values)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="cliport train", description="Train a policy from a preset.")
+    p.add_argument("--preset", required=True, help="preset name or spec file")
+    p.add_argument("--task", required=True, help="task or multi-task group")
+    p.add_argument("--demos", type=int, required=True, help="number of training demonstrations")
+    p.add_argument("--steps", type=int, required=True, help="training iterations")
+    p.add_argument("--batch-size", type=int, default=1, help="batch per process (default 1, as the paper)")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                   help="spec override (dotted key), repeatable")
+    p.add_argument("--out", required=True, help="run folder")
+    p.add_argument("--data", default=None, help="dataset root (default: RUN/../data)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--save-steps", type=int, nargs="+", default=None,
+                   help="checkpoint steps (default: the paper's, truncated to --steps)")
+    p.add_argument("--amp", choices=["bf16", "fp16", "none"], default=None)
+    p.add_argument("--workers", type=int, default=0, help="data-loading worker processes")
+    p.add_argument("--device", default=None)
+    p.add_argument("--log-every", type=int, default=1)
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    res = train(args.preset, args.task, args.demos, args.steps, args.out, batch_size=args.batch_size,
+                overrides=_parse_sets(args.sets) or None, data_dir=args.data, seed=args.seed,
+                save_steps=args.save_steps, amp=None if args.amp == "none" else args.amp,
+                workers=args.workers, device=args.device, progress=not args.no_progress,
+                log_every=args.log_every)
+    if int(os.environ.get("RANK", "0")) == 0:
+        if res.resumed_from >= res.steps:
+            print(f"{res.run_dir}: already trained for {res.steps} steps")
+        else:
+            last = res.losses[-1] if res.losses else {}
+            print(json.dumps({"run": str(res.run_dir), "steps": res.steps, "resumed_from": res.resumed_from,
+                              "checkpoints": res.checkpoints, "last_losses": last}))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
