@@ -1,0 +1,94 @@
+"""``cliport demos`` and ``cliport data`` sub-commands."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def _parse_option(text: str) -> tuple[str, object]:
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"--env-option expects KEY=VALUE, got {text!r}")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
+def demos_main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(
+        prog="cliport demos",
+        description="Generate oracle demonstrations into OUT/<task>-<split>/ (parallel, resumable: "
+        "rerun the same command to continue an interrupted run).",
+    )
+    parser.add_argument("--task", required=True, help="task name, e.g. put-block-in-bowl-seen-colors")
+    parser.add_argument("--split", required=True, choices=("train", "val", "test"))
+    parser.add_argument("--n", type=int, required=True, help="number of successful episodes to save")
+    parser.add_argument("--out", required=True, help="data root; the dataset goes to OUT/<task>-<split>")
+    parser.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
+    parser.add_argument("--cameras", action="store_true", help="also store the raw camera images")
+    parser.add_argument("--max-consecutive-failures", type=int, default=50)
+    parser.add_argument("--max-failures", type=int, default=None, help="default max(100, 2*N)")
+    parser.add_argument("--env-option", action="append", default=[], type=_parse_option, metavar="KEY=VALUE",
+                        help="extra keyword for cliport.envs.make (VALUE parsed as JSON when it can be)")
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+
+    from cliport.data.demos import GenerationError, generate
+
+    try:
+        rep = generate(
+            args.task,
+            args.split,
+            args.n,
+            args.out,
+            workers=args.workers,
+            cameras=args.cameras,
+            env_options=dict(args.env_option),
+            max_consecutive_failures=args.max_consecutive_failures,
+            max_failures=args.max_failures,
+            progress=not args.no_progress,
+        )
+    except (GenerationError, ValueError) as e:
+        print(f"cliport demos: error: {e}", file=sys.stderr)
+        return 1
+    print(json.dumps({"path": str(rep.path), "episodes": rep.n_episodes, "new": rep.n_new,
+                      "failures": rep.n_failures, "attempts": rep.n_attempts}))
+    return 0
+
+
+def data_main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="cliport data", description="Inspect or verify dataset folders.")
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    p_verify = sub.add_parser("verify", help="read every episode and check it against the manifest")
+    p_verify.add_argument("dir", help="a dataset folder, or a data root holding several")
+    p_info = sub.add_parser("info", help="summarise a dataset folder (or every folder of a data root)")
+    p_info.add_argument("dir")
+    args = parser.parse_args(argv)
+
+    from cliport.data.episode import EpisodeError
+    from cliport.data.manifest import dataset_info, find_datasets, verify_dataset
+
+    folders = find_datasets(args.dir)
+    if not folders:
+        print(f"cliport data: error: {args.dir}: no manifest.json here or in its sub-folders", file=sys.stderr)
+        return 1
+    if args.cmd == "info":
+        status = 0
+        for f in folders:
+            try:
+                print(json.dumps(dataset_info(f)))
+            except EpisodeError as e:
+                print(f"cliport data: error: {e}", file=sys.stderr)
+                status = 1
+        return status
+    bad = 0
+    for f in folders:
+        res = verify_dataset(f)
+        for problem in res.problems:
+            print(f"error: {problem}", file=sys.stderr)
+        state = "ok" if res.ok else f"{len(res.problems)} problem(s)"
+        print(f"{f}: {res.n_episodes} episodes, {res.n_steps} steps, {res.n_bytes} bytes: {state}")
+        bad += not res.ok
+    return 1 if bad else 0

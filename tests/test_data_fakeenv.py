@@ -1,0 +1,98 @@
+"""A small deterministic stand-in for a cliport.envs environment, used by the data tests.
+
+Scene ``seed`` has ``1 + seed % 3`` oracle actions. Seeds with ``seed % 5 == 4`` end with a
+total reward below the success threshold; seeds with ``seed % 7 == 6`` have an oracle that
+gives up (returns None). Each scene draws one bright block whose pixel is the pick pixel.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from cliport.geometry import BOUNDS, PIXEL_SIZE
+
+
+class FakeEnv:
+    def __init__(self, task: str, split: str, *, fail_all: bool = False, step_delay: float = 0.0,
+                 crash_seed: int | None = None, cameras: bool = False):
+        self.task, self.split = task, split
+        self.fail_all = fail_all
+        self.step_delay = step_delay
+        self.crash_seed = crash_seed
+        self.cameras = cameras
+        self.resets = 0
+        self.camera_config = [{"name": "fake", "image_size": [12, 16]}]
+
+    def _obs(self):
+        color = np.zeros((320, 160, 3), np.uint8)
+        height = np.zeros((320, 160), np.float32)
+        u, v = self.block
+        color[u - 3:u + 4, v - 3:v + 4] = (250, 40, 40)
+        height[u - 3:u + 4, v - 3:v + 4] = 0.04 + 0.001 * self.t
+        obs = {"color": color, "height": height}
+        if self.cameras:
+            obs["camera_color"] = np.full((3, 12, 16, 3), self.t, np.uint8)
+            obs["camera_depth"] = np.full((3, 12, 16), 0.5 + self.t, np.float32)
+        return obs
+
+    def _info(self):
+        done = self.t >= self.n_actions
+        return {
+            "lang_goal": "done placing blocks." if done else f"put block {self.t} of seed {self.seed} in the bowl",
+            "score": self.total,
+            "success": bool(done and not self.failing),
+            "renderer": "fake",
+            "max_steps": self.n_actions + 1,
+            "objects": {7: (np.array(self.xyz), np.array([0.0, 0.0, 0.0, 1.0]), (0.04, 0.04, 0.04))},
+        }
+
+    def reset(self, seed: int | None = None, options=None):
+        self.resets += 1
+        if self.crash_seed is not None and seed == self.crash_seed:
+            raise RuntimeError(f"simulated crash at seed {seed}")
+        self.seed = int(seed)
+        self.rng = np.random.default_rng(self.seed)
+        self.n_actions = 1 + self.seed % 3
+        self.failing = self.fail_all or self.seed % 5 == 4
+        self.gives_up = self.seed % 7 == 6
+        self.t = 0
+        self.total = 0.0
+        self._place_block()
+        return self._obs(), self._info()
+
+    def _place_block(self):
+        u = int(self.rng.integers(20, 300))
+        v = int(self.rng.integers(20, 140))
+        self.block = (u, v)
+        self.xyz = (BOUNDS[0, 0] + v * PIXEL_SIZE, BOUNDS[1, 0] + u * PIXEL_SIZE, 0.02)
+
+    def oracle_action(self):
+        if self.gives_up and self.t == self.n_actions - 1:
+            return None
+        yaw = float(self.rng.uniform(-math.pi, math.pi))
+        place = (float(self.rng.uniform(0.3, 0.7)), float(self.rng.uniform(-0.45, 0.45)), 0.03)
+        return {"pick": np.array([*self.xyz, 0.0], np.float32), "place": np.array([*place, yaw], np.float32)}
+
+    def step(self, action):
+        if self.step_delay:
+            time.sleep(self.step_delay)
+        self.t += 1
+        reward = (0.5 if self.failing else 1.0) / self.n_actions
+        self.total += reward
+        self._place_block()
+        terminated = self.t >= self.n_actions
+        return self._obs(), reward, terminated, False, self._info()
+
+    def close(self):
+        pass
+
+
+def fake_env_factory(task: str, split: str, **options) -> FakeEnv:
+    return FakeEnv(task, split, **options)
+
+
+def expected_successes(split_seeds):
+    """Seeds the fake oracle solves, in order."""
+    return [s for s in split_seeds if s % 5 != 4 and s % 7 != 6]
