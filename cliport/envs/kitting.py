@@ -21,12 +21,7 @@ shapes and 14-19 the held-out ones.
 """
 from __future__ import annotations
 
-import hashlib
 import math
-import os
-import tempfile
-from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -36,8 +31,8 @@ __all__ = [
     "KIT_SIZE", "KIT_COLOR", "HOLE_COLOR", "KIT_HOLES", "HOLE_Z",
     "shape_index", "shape_pieces", "shape_outline", "shape_mesh", "collision_pieces",
     "shape_area", "shape_footprint_radius", "shape_obj_text", "collision_obj_text",
-    "ShapeFiles", "write_shape_files", "shape_urdf_text", "kit_urdf_text", "write_text_atomic",
-    "GEOMETRY_VERSION",
+    "extrusion_mesh", "extrusion_obj_text", "prisms_obj_text", "shape_urdf_text", "shape_asset_files",
+    "kit_urdf_text", "shape_asset_name", "shape_urdf", "kit_urdf",
 ]
 
 #: Names by index, as used in the instructions.
@@ -77,9 +72,6 @@ KIT_HOLES: tuple[tuple[float, float, float], ...] = (
     (-0.09, 0.045, HOLE_Z), (0.0, 0.045, HOLE_Z), (0.09, 0.045, HOLE_Z),
     (-0.045, -0.045, HOLE_Z), (0.045, -0.045, HOLE_Z),
 )
-
-#: Bump when the generated geometry changes; it is part of the cached file names' hash.
-GEOMETRY_VERSION = 1
 
 
 def shape_index(name_or_index: str | int) -> int:
@@ -311,7 +303,10 @@ def _key(p, q=1e-6):
 def shape_outline(index: int | str) -> list[tuple[np.ndarray, np.ndarray]]:
     """Boundary edges of the shape (the outline), as (start, end) points with the shape on the
     left, in mesh units. Interior edges shared by two pieces are left out."""
-    rings = _split_edges(shape_pieces(index))
+    return _outline_of(_split_edges(shape_pieces(index)))
+
+
+def _outline_of(rings) -> list[tuple[np.ndarray, np.ndarray]]:
     count: dict[tuple, int] = {}
     for ring in rings:
         for a, b in zip(ring, ring[1:] + ring[:1]):
@@ -340,14 +335,17 @@ def shape_footprint_radius(index: int | str) -> float:
 
 
 # --------------------------------------------------------------------------------------------
-# Meshes
+# Meshes of extruded convex partitions (also used for the generated packing objects)
 
 
-def shape_mesh(index: int | str, height: float = MESH_HEIGHT_UNITS):
-    """Closed triangle mesh of the extruded outline: ``(vertices [V, 3], faces [F, 3], normals [F, 3])``
-    in mesh units, z from 0 to ``height``; faces are counter-clockwise seen from outside."""
-    rings = _split_edges(shape_pieces(index))
-    boundary = {frozenset((_key(a), _key(b))) for a, b in shape_outline(index)}
+def extrusion_mesh(pieces: list[np.ndarray], height: float, z0: float = 0.0):
+    """Closed triangle mesh of a convex partition extruded from ``z0`` to ``z0 + height``:
+    ``(vertices [V, 3], faces [F, 3], normals [F, 3])``, faces counter-clockwise seen from outside.
+    Side walls are built only along the outline (edges not shared by two pieces)."""
+    pieces = [np.asarray(p, dtype=np.float64) for p in pieces]
+    rings = _split_edges(pieces)
+    boundary = {frozenset((_key(a), _key(b))) for a, b in _outline_of(rings)}
+    z1 = z0 + height
     verts: list[tuple[float, float, float]] = []
     index_of: dict[tuple, int] = {}
 
@@ -362,7 +360,7 @@ def shape_mesh(index: int | str, height: float = MESH_HEIGHT_UNITS):
     normals: list[tuple[float, float, float]] = []
     for ring in rings:
         cx, cy = np.mean(np.asarray(ring), axis=0)
-        for z, up in ((height, True), (0.0, False)):
+        for z, up in ((z1, True), (z0, False)):
             c = vid(float(cx), float(cy), z)
             for a, b in zip(ring, ring[1:] + ring[:1]):
                 ia, ib = vid(a[0], a[1], z), vid(b[0], b[1], z)
@@ -374,33 +372,41 @@ def shape_mesh(index: int | str, height: float = MESH_HEIGHT_UNITS):
             dx, dy = b[0] - a[0], b[1] - a[1]
             ln = math.hypot(dx, dy)
             nrm = (dy / ln, -dx / ln, 0.0)
-            a0, b0, b1, a1 = vid(a[0], a[1], 0.0), vid(b[0], b[1], 0.0), vid(b[0], b[1], height), vid(a[0], a[1], height)
+            a0, b0, b1, a1 = vid(a[0], a[1], z0), vid(b[0], b[1], z0), vid(b[0], b[1], z1), vid(a[0], a[1], z1)
             faces += [(a0, b0, b1), (a0, b1, a1)]
             normals += [nrm, nrm]
     return np.asarray(verts), np.asarray(faces, dtype=np.int64), np.asarray(normals)
 
 
+def shape_mesh(index: int | str, height: float = MESH_HEIGHT_UNITS):
+    """Closed triangle mesh of the extruded shape in mesh units (z from 0 to ``height``); see
+    ``extrusion_mesh``."""
+    return extrusion_mesh(shape_pieces(index), height)
+
+
 def collision_pieces(index: int | str, height: float = MESH_HEIGHT_UNITS) -> list[np.ndarray]:
-    """The convex prisms of the collision geometry: one ``[2n, 3]`` vertex array per piece."""
+    """The convex prisms of the shape's collision geometry: one ``[2n, 3]`` vertex array per piece."""
+    return _prisms(shape_pieces(index), height, 0.0)
+
+
+def _prisms(pieces, height, z0):
     out = []
-    for poly in shape_pieces(index):
+    for poly in pieces:
+        poly = np.asarray(poly, dtype=np.float64)
         n = len(poly)
-        bottom = np.column_stack([poly, np.zeros(n)])
-        top = np.column_stack([poly, np.full(n, height)])
-        out.append(np.concatenate([bottom, top]))
+        out.append(np.concatenate([np.column_stack([poly, np.full(n, z0)]), np.column_stack([poly, np.full(n, z0 + height)])]))
     return out
 
 
 def _fmt(x: float) -> str:
-    s = f"{x:.6f}".rstrip("0").rstrip(".")
+    s = f"{x:.7f}".rstrip("0").rstrip(".")
     return "0" if s in ("-0", "") else s
 
 
-def shape_obj_text(index: int | str) -> str:
-    """Wavefront OBJ text of the visual mesh (deterministic)."""
-    idx = shape_index(index)
-    verts, faces, normals = shape_mesh(idx)
-    lines = [f"# cliport kitting shape {idx:02d}: {SHAPE_NAMES[idx]} (mesh units; z up)", f"o shape_{idx:02d}"]
+def extrusion_obj_text(pieces: list[np.ndarray], height: float, header: str, z0: float = 0.0) -> str:
+    """Wavefront OBJ text (deterministic) of the extruded partition, with flat face normals."""
+    verts, faces, normals = extrusion_mesh(pieces, height, z0)
+    lines = [f"# {header}", "o mesh"]
     lines += [f"v {_fmt(x)} {_fmt(y)} {_fmt(z)}" for x, y, z in verts]
     uniq: dict[tuple, int] = {}
     nidx = []
@@ -414,16 +420,15 @@ def shape_obj_text(index: int | str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def collision_obj_text(index: int | str) -> str:
-    """OBJ text of the collision geometry: one object (one convex hull in PyBullet) per piece."""
-    idx = shape_index(index)
-    lines = [f"# cliport kitting shape {idx:02d} collision: {SHAPE_NAMES[idx]}, one convex prism per object"]
+def prisms_obj_text(pieces: list[np.ndarray], height: float, header: str, z0: float = 0.0) -> str:
+    """OBJ text of the collision geometry: one object per convex piece, which PyBullet loads as
+    one convex hull each (a compound shape), so concavities stay open."""
+    lines = [f"# {header}"]
     base = 1
-    for k, prism in enumerate(collision_pieces(idx)):
+    for k, prism in enumerate(_prisms(pieces, height, z0)):
         n = len(prism) // 2
         lines.append(f"o hull_{k:02d}")
         lines += [f"v {_fmt(x)} {_fmt(y)} {_fmt(z)}" for x, y, z in prism]
-        # bottom (reversed), top, sides
         lines.append("f " + " ".join(str(base + i) for i in reversed(range(n))))
         lines.append("f " + " ".join(str(base + n + i) for i in range(n)))
         for i in range(n):
@@ -433,68 +438,33 @@ def collision_obj_text(index: int | str) -> str:
     return "\n".join(lines) + "\n"
 
 
-# --------------------------------------------------------------------------------------------
-# Files
-
-
-def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
-    """Write ``text`` to ``path`` atomically (temporary file in the same folder, fsync, rename).
-    Leaves an existing file untouched when its content is already ``text``."""
-    path = Path(path)
-    data = text.encode("utf-8")
-    try:
-        if path.read_bytes() == data:
-            return path
-    except FileNotFoundError:
-        pass
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    return path
-
-
-@dataclass(frozen=True)
-class ShapeFiles:
-    """Paths of a shape's generated meshes."""
-
-    index: int
-    visual: Path
-    collision: Path
-
-
-def write_shape_files(index: int | str, folder: str | os.PathLike) -> ShapeFiles:
-    """Write (or reuse) the shape's visual and collision OBJ files under ``folder/kitting/``.
-
-    File names carry a hash of their content, so files from another geometry version are never
-    mistaken for these; writing is atomic and idempotent."""
+def shape_obj_text(index: int | str) -> str:
+    """OBJ text of the shape's visual mesh (mesh units)."""
     idx = shape_index(index)
-    out = Path(folder) / "kitting"
-    vis, col = shape_obj_text(idx), collision_obj_text(idx)
-    digest = hashlib.sha256((vis + col + str(GEOMETRY_VERSION)).encode()).hexdigest()[:10]
-    vpath = write_text_atomic(out / f"shape-{idx:02d}-{digest}.obj", vis)
-    cpath = write_text_atomic(out / f"shape-{idx:02d}-{digest}-collision.obj", col)
-    return ShapeFiles(idx, vpath, cpath)
+    return extrusion_obj_text(shape_pieces(idx), MESH_HEIGHT_UNITS, f"cliport kitting shape {idx:02d}: {SHAPE_NAMES[idx]} (mesh units, z up)")
 
 
-def shape_urdf_text(files: ShapeFiles, scale=OBJECT_SCALE, color=(1.0, 1.0, 1.0), mass: float = OBJECT_MASS) -> str:
-    """URDF text of one shape body (movable object, or a hole marker with ``HOLE_SCALE``).
+def collision_obj_text(index: int | str) -> str:
+    """OBJ text of the shape's collision mesh: one convex prism per piece."""
+    idx = shape_index(index)
+    return prisms_obj_text(shape_pieces(idx), MESH_HEIGHT_UNITS, f"cliport kitting shape {idx:02d} collision: {SHAPE_NAMES[idx]}")
 
-    Mass 0.1 kg, lateral friction 1.0 and the inertia of the original kitting template."""
+
+# --------------------------------------------------------------------------------------------
+# URDF assets (generated into the asset cache by cliport.envs.assets)
+
+_TEMPLATE_INERTIA = '<inertia ixx="1" ixy="0" ixz="0" iyy="1" iyz="0" izz="1"/>'
+
+
+def shape_urdf_text(index: int | str, scale=OBJECT_SCALE, color=(1.0, 1.0, 1.0), mass: float = OBJECT_MASS,
+                    visual_file: str = "shape.obj", collision_file: str = "shape-collision.obj") -> str:
+    """URDF text of one shape body (a movable object, or a hole marker with ``HOLE_SCALE``):
+    mass 0.1 kg, lateral friction 1.0 and the inertia of the original kitting template."""
+    idx = shape_index(index)
     sx, sy, sz = (_fmt(float(s)) for s in scale)
     r, g, b = (_fmt(float(c)) for c in color[:3])
     return f"""<?xml version="1.0"?>
-<robot name="kitting-shape-{files.index:02d}">
+<robot name="kitting-shape-{idx:02d}">
   <link name="baseLink">
     <contact>
       <lateral_friction value="1.0"/>
@@ -504,12 +474,12 @@ def shape_urdf_text(files: ShapeFiles, scale=OBJECT_SCALE, color=(1.0, 1.0, 1.0)
     <inertial>
       <origin rpy="0 0 0" xyz="0 0 0"/>
       <mass value="{_fmt(mass)}"/>
-      <inertia ixx="1" ixy="0" ixz="0" iyy="1" iyz="0" izz="1"/>
+      {_TEMPLATE_INERTIA}
     </inertial>
     <visual>
       <origin rpy="0 0 0" xyz="0 0 0"/>
       <geometry>
-        <mesh filename="{files.visual.name}" scale="{sx} {sy} {sz}"/>
+        <mesh filename="{visual_file}" scale="{sx} {sy} {sz}"/>
       </geometry>
       <material name="shape-color">
         <color rgba="{r} {g} {b} 1"/>
@@ -518,12 +488,24 @@ def shape_urdf_text(files: ShapeFiles, scale=OBJECT_SCALE, color=(1.0, 1.0, 1.0)
     <collision>
       <origin rpy="0 0 0" xyz="0 0 0"/>
       <geometry>
-        <mesh filename="{files.collision.name}" scale="{sx} {sy} {sz}"/>
+        <mesh filename="{collision_file}" scale="{sx} {sy} {sz}"/>
       </geometry>
     </collision>
   </link>
 </robot>
 """
+
+
+def shape_asset_files(index: int | str, hole: bool = False) -> dict[str, str]:
+    """Files of the shape's URDF asset: the URDF first, then its visual and collision meshes.
+    ``hole=True`` gives the thin dark hole marker (``HOLE_SCALE``, ``HOLE_COLOR``)."""
+    idx = shape_index(index)
+    scale, color = (HOLE_SCALE, HOLE_COLOR) if hole else (OBJECT_SCALE, (1.0, 1.0, 1.0))
+    return {
+        f"shape-{idx:02d}.urdf": shape_urdf_text(idx, scale, color),
+        "shape.obj": shape_obj_text(idx),
+        "shape-collision.obj": collision_obj_text(idx),
+    }
 
 
 def kit_urdf_text() -> str:
@@ -541,7 +523,7 @@ def kit_urdf_text() -> str:
     <inertial>
       <origin rpy="0 0 0" xyz="0 0 0"/>
       <mass value="0.1"/>
-      <inertia ixx="1" ixy="0" ixz="0" iyy="1" iyz="0" izz="1"/>
+      {_TEMPLATE_INERTIA}
     </inertial>
     <visual>
       <origin rpy="0 0 0" xyz="0 0 0"/>
@@ -561,3 +543,36 @@ def kit_urdf_text() -> str:
   </link>
 </robot>
 """
+
+
+def shape_asset_name(index: int | str, hole: bool = False) -> str:
+    """Name of the registered asset of a shape (``kitting-shape-07``) or its hole marker."""
+    return f"kitting-{'hole' if hole else 'shape'}-{shape_index(index):02d}"
+
+
+def shape_urdf(index: int | str, hole: bool = False) -> str:
+    """Path of the shape's (or hole marker's) URDF in the asset cache, generated on first use."""
+    from cliport.envs import assets
+
+    return assets.path(shape_asset_name(index, hole))
+
+
+def kit_urdf() -> str:
+    """Path of the kit board's URDF in the asset cache."""
+    from cliport.envs import assets
+
+    return assets.path("kit")
+
+
+def _register_assets() -> None:
+    from cliport.envs import assets
+
+    if "kit" in assets.names():
+        return
+    assets.register("kit")(lambda: {"kit.urdf": kit_urdf_text()})
+    for i in range(N_SHAPES):
+        for hole in (False, True):
+            assets.register(shape_asset_name(i, hole))(lambda i=i, hole=hole: shape_asset_files(i, hole))
+
+
+_register_assets()
