@@ -11,12 +11,13 @@ from torch import nn
 
 def frozen_models(module: nn.Module) -> list[nn.Module]:
     """The distinct frozen pretrained models a module uses (they are hidden from parameters())."""
+    from cliport.encoders.shared import FrozenHolder
+
     seen: dict[int, nn.Module] = {}
     for sub in module.modules():
-        getter = getattr(sub, "frozen_modules", None)
-        if callable(getter):
-            for model in getter():
-                seen.setdefault(id(model), model)
+        entry = sub.shared_entry if isinstance(sub, FrozenHolder) else None
+        if entry is not None:
+            seen.setdefault(id(entry.model), entry.model)
     return list(seen.values())
 
 

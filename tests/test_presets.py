@@ -198,3 +198,40 @@ def test_describe_counts_offline(capsys):
     out = capsys.readouterr().out
     assert "pick" in out and "place" in out and "trainable" in out
     assert describe_main(["cliport", "--set", "place.crop_sz=3"]) == 2
+
+
+def test_third_party_fusion_registers_and_builds_from_a_spec():
+    """The docs/extending.md example: a registered op is usable from a spec with no other code."""
+    from typing import Annotated
+
+    from torch import nn
+
+    from cliport import DERIVED, FUSIONS
+    from cliport.fusion.ops import tile_like
+
+    if "test_gated_mult" not in FUSIONS:
+        @FUSIONS.register("test_gated_mult")
+        class GatedMult(nn.Module):
+            def __init__(self, *, temperature: float = 1.0, channels: Annotated[int, DERIVED],
+                         vector_dim: Annotated[int | None, DERIVED] = None):
+                super().__init__()
+                self.temperature = temperature
+                self.proj = nn.Linear(vector_dim, channels) if vector_dim else None
+                self.out_channels = channels
+
+            def forward(self, x1, x2):
+                if x2.dim() == 2 and self.proj is not None:
+                    x2 = self.proj(x2)
+                return x1 * torch.sigmoid(tile_like(x2, x1) / self.temperature)
+
+    spec = without_pretrained(load_spec("transporter_lang", [
+        "streams.net.lang_fusion={type: test_gated_mult, temperature: 2}", "place.n_rotations=4"]))
+    policy = cliport.create_policy(spec)
+    used = [m for m in policy.modules() if type(m).__name__ == "GatedMult"]
+    assert used and all(m.temperature == 2.0 for m in used)
+    with pytest.raises(SpecError, match="temperatur"):
+        cliport.validate(load_spec(spec, ["streams.net.lang_fusion.temperatur=3"]))
+    batch = make_batch(policy, 2)
+    loss = policy.loss(batch)["total"]
+    loss.backward()
+    assert all(m.proj.weight.grad is not None for m in used)
