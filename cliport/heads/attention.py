@@ -1,0 +1,100 @@
+"""Pick head (``attention``, REFERENCE B.1): an FCN over the image padded to a square.
+
+The raw ``[B, 6, H, W]`` image is zero-padded to a square (320x320 for 320x160: 80 columns each
+side), optionally rotated ``n_rotations`` times about the padded centre (a batch dimension),
+passed through the FCN (1 output channel), rotated back and cropped to ``[B, R, H, W]``.
+With ``n_rotations == 1`` (every paper model) the no-op rotation is skipped.
+"""
+from __future__ import annotations
+
+from typing import Annotated
+
+import torch
+from torch import nn
+
+from cliport.heads.losses import HeadOutput, Reduction, decode, heatmap_cross_entropy
+from cliport.heads.rotation import rotate, rotation_angles
+from cliport.registry import DERIVED, HEADS, Child, SpecError
+from cliport.streams.fcn import build_fcn
+
+__all__ = ["Attention", "square_padding"]
+
+
+def square_padding(h: int, w: int) -> tuple[int, int, int, int]:
+    """(top, bottom, left, right) zero padding that makes an ``h x w`` image square, split equally."""
+    side = max(h, w)
+    top, left = (side - h) // 2, (side - w) // 2
+    return top, side - h - top, left, side - w - left
+
+
+def check_rotations(node: dict, path: str, option: str = "n_rotations") -> None:
+    if node[option] < 1:
+        raise SpecError(f"{path}.{option}" if path else option, f"must be at least 1, got {node[option]}")
+
+
+@HEADS.register("attention")
+class Attention(nn.Module):
+    """Pick affordances ``[B, R, H, W]`` for an image and an optional language goal."""
+
+    is_place = False
+
+    def __init__(
+        self,
+        *,
+        streams: Annotated[dict, DERIVED],
+        in_channels: Annotated[int, DERIVED] = 6,
+        n_rotations: int = 1,
+        output_fusion: Annotated[dict | None, Child("fusions")] = {"type": "add"},  # noqa: B006 - read only
+        loss_reduction: Reduction = "mean",
+    ):
+        super().__init__()
+        if n_rotations < 1:
+            raise ValueError(f"attention: n_rotations must be at least 1, got {n_rotations}")
+        self.n_rotations = n_rotations
+        self.loss_reduction = loss_reduction
+        self.fcn = build_fcn(streams, "fcn", in_channels=in_channels, out_channels=1, output_fusion=output_fusion)
+
+    @classmethod
+    def validate_spec(cls, node: dict, path: str) -> None:
+        check_rotations(node, path)
+
+    def _input(self, image: torch.Tensor, goal) -> torch.Tensor:
+        return image
+
+    def _lang(self, goal):
+        return goal if isinstance(goal, (list, tuple)) else None
+
+    def forward(self, image: torch.Tensor, goal=None, pivot=None) -> torch.Tensor:
+        """Logits ``[B, R, H, W]``; ``goal`` is B instructions (or None); ``pivot`` is ignored."""
+        if image.dim() != 4:
+            raise ValueError(f"attention: expected an image batch [B, C, H, W], got {tuple(image.shape)}")
+        b, _, h, w = image.shape
+        x = self._input(image, goal)
+        top, bottom, left, right = square_padding(h, w)
+        x = nn.functional.pad(x, (left, right, top, bottom))
+        r = self.n_rotations
+        side = x.shape[-1]
+        if r == 1:
+            logits = self.fcn(x, self._lang(goal))  # [B, 1, S, S]
+        else:
+            center = (side // 2, side // 2)  # the original's pivot: (padded H // 2, padded W // 2)
+            angles = rotation_angles(r, device=x.device)
+            x = rotate(x.repeat_interleave(r, dim=0), angles, center)  # row b*R + r
+            logits = self.fcn(x, self._lang(goal))  # [B*R, 1, S, S]
+            logits = rotate(logits, -angles, center)
+        logits = logits.reshape(b, r, side, side)
+        return logits[:, :, top:top + h, left:left + w]
+
+    def loss_from_logits(self, logits: torch.Tensor, pixel: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+        return heatmap_cross_entropy(logits, pixel, theta, self.loss_reduction)
+
+    def loss(self, image, goal, pixel, theta, pivot=None) -> torch.Tensor:
+        """Cross-entropy against the one-hot label at ``(rotation_index(theta), u, v)``."""
+        return self.loss_from_logits(self(image, goal, pivot), pixel, theta)
+
+    @torch.no_grad()
+    def predict(self, image, goal=None, pivot=None) -> HeadOutput:
+        return decode(self(image, goal, pivot))
+
+    def extra_repr(self) -> str:
+        return f"n_rotations={self.n_rotations}, loss_reduction={self.loss_reduction!r}"

@@ -1,0 +1,130 @@
+"""Place head (``transport``, REFERENCE B.2): rotated crops around the pick, cross-correlated.
+
+1. Key FCN on the image zero-padded by ``crop_size/2`` -> ``[B, kernel_dim, H+c, W+c]``.
+2. The ``n_rotations`` crops of ``crop_size`` centred on the pivot (the pick pixel), rotated by
+   ``r * 360/R`` degrees, sampled directly from the image in one ``grid_sample`` call
+   (``[B*R, 6, c, c]``, row ``b*R + r``) -> query FCN -> ``[B*R, kernel_dim, c, c]`` kernels.
+3. Logits ``[B, R, H, W]``: the cross-correlation of each sample's R kernels with its key
+   features (:func:`cliport.heads.correlation.transport_correlation`).
+"""
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+import torch
+from torch import nn
+
+from cliport.heads.attention import check_rotations
+from cliport.heads.correlation import transport_correlation
+from cliport.heads.losses import HeadOutput, Reduction, decode, heatmap_cross_entropy
+from cliport.heads.rotation import rotated_crops, rotation_angles
+from cliport.registry import DERIVED, HEADS, Child, SpecError
+from cliport.streams.fcn import build_fcn
+
+__all__ = ["Transport", "check_crop_size", "check_pivot"]
+
+
+def check_crop_size(node: dict, path: str) -> None:
+    size = node["crop_size"]
+    if size < 16 or size % 16:
+        raise SpecError(f"{path}.crop_size" if path else "crop_size",
+                        f"must be a positive multiple of 16 (the streams downsample by up to 16), got {size}")
+
+
+def check_pivot(pivot, batch: int, where: str) -> torch.Tensor:
+    if pivot is None:
+        raise ValueError(f"{where}: a place head needs the pick pixels (pivot [B, 2])")
+    pivot = torch.as_tensor(pivot)
+    if pivot.shape != (batch, 2):
+        raise ValueError(f"{where}: expected pivot [B, 2] = [{batch}, 2], got {tuple(pivot.shape)}")
+    return pivot
+
+
+@HEADS.register("transport")
+class Transport(nn.Module):
+    """Place affordances ``[B, R, H, W]`` given the image, the goal and the pick pixel."""
+
+    is_place = True
+
+    def __init__(
+        self,
+        *,
+        streams: Annotated[dict, DERIVED],
+        in_channels: Annotated[int, DERIVED] = 6,
+        n_rotations: int = 36,
+        crop_size: int = 64,
+        kernel_dim: int = 3,
+        output_fusion: Annotated[dict | None, Child("fusions")] = {"type": "conv"},  # noqa: B006 - read only
+        correlation: Literal["direct", "fft"] = "direct",
+        resample: Literal["exact", "original"] = "exact",
+        loss_reduction: Reduction = "mean",
+    ):
+        super().__init__()
+        if n_rotations < 1 or crop_size < 16 or crop_size % 16 or kernel_dim < 1:
+            raise ValueError(f"transport: invalid n_rotations={n_rotations}, crop_size={crop_size} "
+                             f"(a multiple of 16) or kernel_dim={kernel_dim}")
+        self.n_rotations = n_rotations
+        self.crop_size = crop_size
+        self.pad = crop_size // 2
+        self.kernel_dim = kernel_dim
+        self.correlation = correlation
+        self.resample = resample
+        self.loss_reduction = loss_reduction
+        self._build(streams, in_channels, output_fusion)
+
+    def _build(self, streams, in_channels, output_fusion) -> None:
+        self.key = build_fcn(streams, "key", in_channels=in_channels, out_channels=self.kernel_dim,
+                             output_fusion=output_fusion)
+        self.query = build_fcn(streams, "query", in_channels=in_channels, out_channels=self.kernel_dim,
+                               output_fusion=output_fusion)
+
+    @classmethod
+    def validate_spec(cls, node: dict, path: str) -> None:
+        check_rotations(node, path)
+        check_crop_size(node, path)
+        if node["kernel_dim"] < 1:
+            raise SpecError(f"{path}.kernel_dim" if path else "kernel_dim", f"must be at least 1, got {node['kernel_dim']}")
+
+    # -- pieces ----------------------------------------------------------------------------------
+    def pad_image(self, image: torch.Tensor) -> torch.Tensor:
+        p = self.pad
+        return nn.functional.pad(image, (p, p, p, p))
+
+    def crops(self, image: torch.Tensor, pivot: torch.Tensor) -> torch.Tensor:
+        """The R rotated crops around each pivot, ``[B*R, C, crop, crop]`` (row ``b*R + r``)."""
+        angles = rotation_angles(self.n_rotations, device=image.device)
+        return rotated_crops(image, pivot, angles, self.crop_size)
+
+    def correlate(self, key: torch.Tensor, kernels: torch.Tensor, out_size) -> torch.Tensor:
+        return transport_correlation(key, kernels, out_size, pad=self.pad, method=self.correlation,
+                                     resample=self.resample)
+
+    def features(self, image: torch.Tensor, goal, pivot: torch.Tensor):
+        lang = goal if isinstance(goal, (list, tuple)) else None
+        key = self.key(self.pad_image(image), lang)  # [B, k, H+c, W+c]
+        kernels = self.query(self.crops(image, pivot), lang)  # [B*R, k, c, c]
+        return key, kernels
+
+    # -- interface -------------------------------------------------------------------------------
+    def forward(self, image: torch.Tensor, goal=None, pivot=None) -> torch.Tensor:
+        """Logits ``[B, R, H, W]``; ``pivot`` is the pick pixels ``[B, 2]`` (long, ``(u, v)``)."""
+        if image.dim() != 4:
+            raise ValueError(f"transport: expected an image batch [B, C, H, W], got {tuple(image.shape)}")
+        pivot = check_pivot(pivot, image.shape[0], "transport").to(image.device)
+        key, kernels = self.features(image, goal, pivot)
+        return self.correlate(key, kernels, image.shape[-2:])
+
+    def loss_from_logits(self, logits: torch.Tensor, pixel: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+        return heatmap_cross_entropy(logits, pixel, theta, self.loss_reduction)
+
+    def loss(self, image, goal, pixel, theta, pivot=None) -> torch.Tensor:
+        """Cross-entropy against the one-hot label at ``(rotation_index(theta), u, v)``."""
+        return self.loss_from_logits(self(image, goal, pivot), pixel, theta)
+
+    @torch.no_grad()
+    def predict(self, image, goal=None, pivot=None) -> HeadOutput:
+        return decode(self(image, goal, pivot))
+
+    def extra_repr(self) -> str:
+        return (f"n_rotations={self.n_rotations}, crop_size={self.crop_size}, kernel_dim={self.kernel_dim}, "
+                f"correlation={self.correlation!r}, resample={self.resample!r}, loss_reduction={self.loss_reduction!r}")
