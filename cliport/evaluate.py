@@ -1,0 +1,367 @@
+"""Evaluation: ``cliport eval`` and :func:`evaluate`.
+
+The paper's workflow (appendix "Evaluation Workflow"): train, score every saved checkpoint on
+the validation scenes, pick the best, score that one on the test scenes. Scenes are replayed
+exactly: the seeds come from the split's dataset manifest and each episode starts with
+``env.reset(seed=seed)`` in an env made with ``mode=split``.
+
+Results, written atomically under ``RUN/eval/<task>/<split>/``:
+
+* ``step-XXXXXXX.json``: every episode (seed, score, steps, success, failure reasons,
+  instruction) and the mean score of one checkpoint;
+* ``summary.json``: the mean score of every scored checkpoint; on ``val`` the best one
+  (``best``), on ``test`` the checkpoint that was tested because it was best on ``val``.
+
+Checkpoint selection rule: the highest mean validation score; ties go to the earliest step
+(the fewest training iterations reaching that score).
+
+A score is ``100 x`` the sum of the episode's rewards (the tasks give partial credit).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from cliport import checkpoint as ckpt
+
+__all__ = ["EpisodeResult", "run_episode", "evaluate", "evaluate_run", "best_checkpoint",
+           "split_seeds", "select_best", "main", "result_path", "summary_path"]
+
+SPLITS = ("val", "test")
+
+
+@dataclass
+class EpisodeResult:
+    seed: int
+    score: float
+    steps: int
+    max_steps: int
+    success: bool
+    failure_reasons: list[str] = field(default_factory=list)
+    instruction: str | None = None
+
+
+# ----------------------------------------------------------------------------- data access
+
+
+def split_seeds(data_dir: str | os.PathLike, task: str, split: str, n: int) -> list[int]:
+    """The first ``n`` stored scene seeds of ``task``'s ``split`` (from the dataset manifest)."""
+    from cliport import data
+
+    seeds = [int(s) for s in data.seeds(data_dir, task, split)]
+    if len(seeds) < n:
+        where = data.split_dir(data_dir, task, split)
+        raise ValueError(f"{where}: the {split} split of {task} has {len(seeds)} stored episodes, "
+                         f"{n} were requested (generate more with `cliport demos`)")
+    return seeds[:n]
+
+
+def goal_image(data_dir: str | os.PathLike, task: str, split: str, seed: int) -> np.ndarray:
+    """The goal observation for image-goal policies: the stored demo's final step (as the
+    original), as the ``[320, 160, 6]`` policy input."""
+    from cliport import data, envs
+
+    episode = data.read_episode_by_seed(data_dir, task, split, seed)
+    return envs.policy_input(episode.observation(-1))
+
+
+# ----------------------------------------------------------------------------- one episode
+
+
+def run_episode(policy, env, seed: int, goal_kind: str, goal_obs=None) -> EpisodeResult:
+    """Replay scene ``seed`` with ``policy`` until done or the task's step limit."""
+    from cliport import envs
+
+    obs, info = env.reset(seed=int(seed))
+    max_steps = int(info["max_steps"])  # read after reset: some tasks set it there
+    instruction = info.get("lang_goal")
+    total, steps, reasons = 0.0, 0, []
+    done = False
+    while not done and steps < max_steps:
+        if goal_kind == "language":
+            goal = info["lang_goal"]
+        elif goal_kind == "image":
+            goal = goal_obs
+        else:
+            goal = None
+        action = policy.act(envs.policy_input(obs), goal)
+        obs, reward, terminated, truncated, info = env.step(action.env_action())
+        total += float(reward)
+        steps += 1
+        for key in ("failure", "failure_reason"):
+            if info.get(key):
+                reasons.append(f"step {steps}: {info[key]}")
+        done = bool(terminated or truncated)
+    success = bool(info.get("success", total >= 0.99))
+    if not success:
+        if not done:
+            reasons.append(f"step limit reached ({max_steps} actions)")
+        elif truncated and not terminated:
+            reasons.append("episode truncated by the environment")
+    return EpisodeResult(seed=int(seed), score=100.0 * total, steps=steps, max_steps=max_steps,
+                         success=success, failure_reasons=reasons, instruction=instruction)
+
+
+# ----------------------------------------------------------------------------- workers
+
+
+def _load_policy(folder: Path, device: str | None):
+    import cliport
+    import torch
+
+    try:
+        ckpt.verify(folder)
+    except ckpt.CheckpointError:
+        raise
+    dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        policy = cliport.load(folder, device=dev)
+    except (ValueError, FileNotFoundError, OSError) as e:
+        raise ckpt.CheckpointError(str(e)) from None
+    policy.eval()
+    return policy
+
+
+def _episodes_worker(args) -> list[dict]:
+    folder, task, split, seeds, data_dir, device, threads = args
+    import torch
+
+    if threads:
+        torch.set_num_threads(threads)
+    return [asdict(r) for r in _run_seeds(Path(folder), task, split, seeds, data_dir, device)]
+
+
+def _run_seeds(folder: Path, task: str, split: str, seeds: Sequence[int], data_dir, device,
+               policy=None) -> list[EpisodeResult]:
+    from cliport import envs
+
+    if policy is None:
+        policy = _load_policy(folder, device)
+    env = envs.make(task, mode=split)
+    try:
+        out = []
+        for seed in seeds:
+            goal_obs = goal_image(data_dir, task, split, seed) if policy.goal_kind == "image" else None
+            out.append(run_episode(policy, env, seed, policy.goal_kind, goal_obs))
+        return out
+    finally:
+        env.close()
+
+
+# ----------------------------------------------------------------------------- files
+
+
+def eval_dir(run_dir, task: str, split: str) -> Path:
+    return Path(run_dir) / "eval" / task / split
+
+
+def result_path(run_dir, task: str, split: str, step: int) -> Path:
+    return eval_dir(run_dir, task, split) / f"{ckpt.step_dirname(step)}.json"
+
+
+def summary_path(run_dir, task: str, split: str) -> Path:
+    return eval_dir(run_dir, task, split) / "summary.json"
+
+
+def _read_result(path: Path, seeds: Sequence[int]) -> dict | None:
+    """An earlier result for exactly these seeds, or None."""
+    if not path.is_file():
+        return None
+    try:
+        rec = json.loads(path.read_text())
+    except json.JSONDecodeError:
+        return None
+    if [e["seed"] for e in rec.get("episodes", [])] != list(seeds):
+        return None
+    return rec
+
+
+def select_best(scores: dict[int, float]) -> tuple[int, float]:
+    """Best checkpoint: highest mean score, ties to the earliest step."""
+    if not scores:
+        raise ValueError("no scored checkpoints to choose from")
+    step = min(scores, key=lambda s: (-scores[s], s))
+    return step, scores[step]
+
+
+def best_checkpoint(run_dir, task: str) -> int:
+    """The step chosen on validation (``RUN/eval/<task>/val/summary.json``)."""
+    path = summary_path(run_dir, task, "val")
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"{path}: no validation summary; run `cliport eval --run {run_dir} --task {task} "
+            "--split val --checkpoint all` first")
+    summary = ckpt.read_json(path)
+    try:
+        return int(summary["best"]["step"])
+    except (KeyError, TypeError, ValueError):
+        raise ValueError(f"{path}: field 'best.step' missing or not a step number") from None
+
+
+# ----------------------------------------------------------------------------- API
+
+
+def evaluate(run_dir, task: str, split: str = "val", episodes: int = 100,
+             checkpoint: str | int | None = None, workers: int = 1,
+             data_dir: str | os.PathLike | None = None, device: str | None = None,
+             progress: bool = True, rescore: bool = False) -> dict:
+    """Score checkpoints of ``run_dir`` on ``episodes`` stored scenes of ``task``/``split``.
+
+    ``checkpoint``: ``all`` (default on val), ``best`` (default on test: the best validation
+    checkpoint), ``last`` or a step number. Checkpoints already scored on the same seeds are
+    not run again unless ``rescore``. Returns the split's summary.
+    """
+    run_dir = Path(run_dir)
+    if split not in SPLITS:
+        raise ValueError(f"--split: expected one of {', '.join(SPLITS)}, got {split!r}")
+    if episodes < 1:
+        raise ValueError(f"--episodes must be at least 1, got {episodes}")
+    if checkpoint is None:
+        checkpoint = "all" if split == "val" else "best"
+    if data_dir is None:
+        run_json = run_dir / "run.json"
+        data_dir = ckpt.read_json(run_json).get("data_dir") if run_json.is_file() else None
+        if data_dir is None:
+            raise ValueError(f"{run_json}: no data_dir recorded; pass --data")
+    data_dir = Path(data_dir)
+    if checkpoint == "best":
+        step = best_checkpoint(run_dir, task)
+        chosen = ckpt.resolve(run_dir, step)
+    else:
+        chosen = ckpt.resolve(run_dir, checkpoint)
+    seeds = split_seeds(data_dir, task, split, episodes)
+
+    scores: dict[int, float] = {}
+    path = summary_path(run_dir, task, split)
+    if path.is_file():
+        old = ckpt.read_json(path)
+        if old.get("seeds") == seeds:
+            scores = {int(k): float(v) for k, v in old.get("scores", {}).items()}
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(chosen) * len(seeds), desc=f"eval {task} {split}", unit="ep", dynamic_ncols=True)
+    try:
+        for step, folder in chosen:
+            out = result_path(run_dir, task, split, step)
+            rec = None if rescore else _read_result(out, seeds)
+            if rec is None:
+                results = _score(folder, task, split, seeds, data_dir, device, workers, bar)
+                rec = _record(task, split, step, folder, results)
+                ckpt.atomic_write_json(out, rec)
+            elif bar is not None:
+                bar.update(len(seeds))
+            scores[step] = rec["mean_score"]
+    finally:
+        if bar is not None:
+            bar.close()
+
+    summary = {"task": task, "split": split, "n_episodes": len(seeds), "seeds": seeds,
+               "scores": {str(s): scores[s] for s in sorted(scores)}}
+    if split == "val":
+        best_step, best_score = select_best(scores)
+        summary["best"] = {"step": best_step, "score": best_score,
+                           "rule": "highest mean validation score; ties go to the earliest step"}
+    else:
+        if checkpoint == "best":
+            summary["selected"] = {"step": chosen[0][0], "score": scores[chosen[0][0]],
+                                   "rule": "best validation checkpoint"}
+        elif path.is_file():
+            prev = ckpt.read_json(path)
+            if "selected" in prev and int(prev["selected"]["step"]) in scores:
+                summary["selected"] = prev["selected"]
+    ckpt.atomic_write_json(path, summary)
+    return summary
+
+
+def _score(folder: Path, task: str, split: str, seeds: list[int], data_dir: Path, device,
+           workers: int, bar) -> list[EpisodeResult]:
+    workers = max(1, min(int(workers or 1), len(seeds)))
+    if workers == 1:
+        from cliport import envs
+
+        policy = _load_policy(folder, device)
+        env = envs.make(task, mode=split)
+        results = []
+        try:
+            for seed in seeds:
+                goal_obs = goal_image(data_dir, task, split, seed) if policy.goal_kind == "image" else None
+                results.append(run_episode(policy, env, seed, policy.goal_kind, goal_obs))
+                if bar is not None:
+                    bar.update(1)
+        finally:
+            env.close()
+        return results
+    import multiprocessing as mp
+
+    _load_policy(folder, device)  # fail here, with the file named, rather than in every worker
+    chunks = [list(c) for c in np.array_split(np.asarray(seeds), workers) if len(c)]
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    jobs = [(str(folder), task, split, [int(s) for s in c], str(data_dir), device, threads) for c in chunks]
+    results: list[EpisodeResult] = []
+    with mp.get_context("spawn").Pool(len(jobs)) as pool:
+        for chunk in pool.imap(_episodes_worker, jobs):
+            results.extend(EpisodeResult(**r) for r in chunk)
+            if bar is not None:
+                bar.update(len(chunk))
+    return results
+
+
+def _record(task, split, step, folder, results: list[EpisodeResult]) -> dict:
+    scores = [r.score for r in results]
+    return {"task": task, "split": split, "step": step, "checkpoint": folder.name,
+            "n_episodes": len(results), "mean_score": float(np.mean(scores)),
+            "std_score": float(np.std(scores)), "success_rate": float(np.mean([r.success for r in results])),
+            "episodes": [asdict(r) for r in results]}
+
+
+def evaluate_run(run_dir, task: str, val_episodes: int, test_episodes: int, **kwargs) -> dict:
+    """Phases 3 and 4: score every checkpoint on val, then the best one on test."""
+    evaluate(run_dir, task, "val", val_episodes, "all", **kwargs)
+    return evaluate(run_dir, task, "test", test_episodes, "best", **kwargs)
+
+
+# ----------------------------------------------------------------------------- command line
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="cliport eval", description="Evaluate checkpoints on stored val/test scenes.")
+    p.add_argument("--run", required=True, help="run folder (from cliport train)")
+    p.add_argument("--task", required=True)
+    p.add_argument("--split", choices=SPLITS, default="val")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--checkpoint", default=None,
+                   help="best | last | STEP | all (default: all on val, best on test)")
+    p.add_argument("--workers", type=int, default=1, help="episode worker processes")
+    p.add_argument("--data", default=None, help="dataset root (default: the one the run trained on)")
+    p.add_argument("--device", default=None)
+    p.add_argument("--rescore", action="store_true", help="score again even if results exist")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        summary = evaluate(args.run, args.task, args.split, args.episodes, args.checkpoint,
+                           workers=args.workers, data_dir=args.data, device=args.device,
+                           progress=not args.no_progress, rescore=args.rescore)
+    except (ckpt.CheckpointError, FileNotFoundError, ValueError) as e:
+        print(f"cliport eval: {e}", file=sys.stderr)
+        return 1
+    shown = {k: v for k, v in summary.items() if k != "seeds"}
+    print(json.dumps(shown, indent=1))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,221 @@
+"""Pictures: ``cliport show``.
+
+* Affordances (``--out FILE.png``): the observation's color image, the pick heatmap over it and
+  the place heatmap at its best rotation, with the argmax pick and place marked, as in the
+  paper's figures.
+* Rollout (``--video FILE.mp4|.gif``): one episode played by the policy, every frame with the
+  instruction, the step and the running score drawn in.
+"""
+from __future__ import annotations
+
+import argparse
+import io
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from cliport import checkpoint as ckpt
+
+__all__ = ["affordance_figure", "save_affordances", "rollout_frames", "save_video", "show", "main"]
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _normalise(h: np.ndarray) -> np.ndarray:
+    h = np.asarray(h, dtype=np.float64)
+    lo, hi = float(h.min()), float(h.max())
+    return np.zeros_like(h) if hi <= lo else (h - lo) / (hi - lo)
+
+
+def affordance_figure(color: np.ndarray, action, instruction: str | None = None):
+    """A matplotlib figure of the pick and place affordances of ``action`` (from
+    ``policy.act(..., return_heatmaps=True)``) over ``color`` ([H, W, 3] uint8)."""
+    plt = _plt()
+    if action.heatmaps is None:
+        raise ValueError("the action carries no heatmaps; call policy.act(..., return_heatmaps=True)")
+    pick = np.asarray(action.heatmaps["pick"])
+    place = np.asarray(action.heatmaps["place"])
+    pick_map = pick.max(axis=0) if pick.ndim == 3 else pick
+    if place.ndim == 3:
+        best_rot = int(np.argmax(place.reshape(place.shape[0], -1).max(axis=1)))
+        place_map = place[best_rot]
+        rot_text = f"rotation {best_rot}/{place.shape[0]} ({360.0 * best_rot / place.shape[0]:.0f} deg)"
+    else:
+        place_map, rot_text = place, ""
+    fig, axes = plt.subplots(1, 3, figsize=(9, 6.2))
+    (u0, v0), (u1, v1) = action.pick, action.place
+    axes[0].imshow(color)
+    axes[0].set_title("observation")
+    axes[1].imshow(color)
+    axes[1].imshow(_normalise(pick_map), cmap="jet", alpha=0.55)
+    axes[1].plot([v0], [u0], marker="o", ms=10, mfc="none", mec="white", mew=2.5)
+    axes[1].set_title(f"pick affordance\nargmax ({u0}, {v0})", fontsize=9)
+    axes[2].imshow(color)
+    axes[2].imshow(_normalise(place_map), cmap="jet", alpha=0.55)
+    axes[2].plot([v1], [u1], marker="x", ms=12, mec="white", mew=3)
+    axes[2].plot([v0], [u0], marker="o", ms=8, mfc="none", mec="white", mew=1.5)
+    axes[2].set_title(f"place affordance\n{rot_text}\nargmax ({u1}, {v1})", fontsize=9)
+    for ax in axes:
+        ax.set_xticks([])
+        ax.set_yticks([])
+    if instruction:
+        fig.suptitle(f'"{instruction}"', fontsize=11)
+    fig.tight_layout()
+    return fig
+
+
+def _png_bytes(fig) -> bytes:
+    plt = _plt()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def save_affordances(policy, obs: dict, goal, out: str | Path, instruction: str | None = None):
+    """Run ``policy.act`` on ``obs`` and write the affordance picture to ``out`` (PNG).
+    Returns the action."""
+    from cliport import envs
+
+    action = policy.act(envs.policy_input(obs), goal, return_heatmaps=True)
+    fig = affordance_figure(np.asarray(obs["color"]), action, instruction)
+    ckpt.atomic_write_bytes(out, _png_bytes(fig))
+    return action
+
+
+def _frame(color: np.ndarray, lines: list[str]) -> np.ndarray:
+    plt = _plt()
+    h, w = color.shape[:2]
+    scale = 2.0
+    fig = plt.figure(figsize=(w * scale / 100 + 2.4, h * scale / 100 + 0.9), dpi=100)
+    ax = fig.add_axes([0.0, 0.14, 1.0, 0.86])
+    ax.imshow(color)
+    ax.set_axis_off()
+    fig.text(0.02, 0.02, "\n".join(lines), fontsize=8, family="monospace", va="bottom")
+    fig.canvas.draw()
+    frame = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    plt.close(fig)
+    # Even sizes for video encoders.
+    return frame[: frame.shape[0] // 2 * 2, : frame.shape[1] // 2 * 2]
+
+
+def rollout_frames(policy, env, seed: int, instruction: str | None = None, goal_obs=None) -> tuple[list[np.ndarray], float]:
+    """Play scene ``seed``; one frame per observation. Returns (frames, score 0-100)."""
+    from cliport import envs
+
+    obs, info = env.reset(seed=int(seed))
+    max_steps = int(info["max_steps"])
+    total, step, done = 0.0, 0, False
+    frames = []
+
+    def text():
+        goal_text = instruction or info.get("lang_goal") or ""
+        return [f"{goal_text}", f"step {step}/{max_steps}   score {100 * total:.1f}"]
+
+    frames.append(_frame(np.asarray(obs["color"]), text()))
+    while not done and step < max_steps:
+        if policy.goal_kind == "language":
+            goal = instruction or info["lang_goal"]
+        elif policy.goal_kind == "image":
+            goal = goal_obs
+        else:
+            goal = None
+        action = policy.act(envs.policy_input(obs), goal)
+        obs, reward, terminated, truncated, info = env.step(action.env_action())
+        total += float(reward)
+        step += 1
+        done = bool(terminated or truncated)
+        frames.append(_frame(np.asarray(obs["color"]), text()))
+    return frames, 100.0 * total
+
+
+def save_video(frames: list[np.ndarray], out: str | Path, fps: float = 2.0) -> None:
+    """Write frames as MP4 (ffmpeg) or GIF, atomically."""
+    import imageio.v2 as imageio
+
+    out = Path(out)
+    suffix = out.suffix.lower()
+    if suffix not in (".mp4", ".gif"):
+        raise ValueError(f"{out}: the video must end in .mp4 or .gif")
+    tmp = out.parent / f".tmp-{out.stem}{suffix}"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if suffix == ".gif":
+        imageio.mimsave(tmp, frames, format="GIF", duration=1000.0 / fps, loop=0)
+    else:
+        imageio.mimsave(tmp, frames, format="FFMPEG", fps=fps, macro_block_size=1)
+    with open(tmp, "rb") as f:
+        data = f.read()
+    tmp.unlink()
+    ckpt.atomic_write_bytes(out, data)
+
+
+def show(run: str | Path, task: str, seed: int, out: str | Path | None = None, video: str | Path | None = None,
+         checkpoint: str | int = "last", instruction: str | None = None, split: str = "test",
+         data_dir: str | Path | None = None, device: str | None = None) -> dict:
+    """Draw the affordances at the first step of scene ``seed`` and/or a rollout video."""
+    from cliport import envs
+    from cliport.evaluate import _load_policy, best_checkpoint, goal_image
+
+    run = Path(run)
+    if out is None and video is None:
+        raise ValueError("nothing to draw: give --out FILE.png and/or --video FILE.mp4|.gif")
+    if checkpoint == "best":
+        checkpoint = best_checkpoint(run, task)
+    (step, folder), = ckpt.resolve(run, checkpoint)
+    policy = _load_policy(folder, device)
+    goal_obs = None
+    if policy.goal_kind == "image":
+        if data_dir is None:
+            data_dir = ckpt.read_json(run / "run.json").get("data_dir")
+        goal_obs = goal_image(data_dir, task, split, seed)
+    env = envs.make(task, mode=split)
+    result = {"checkpoint": step}
+    try:
+        if out is not None:
+            obs, info = env.reset(seed=int(seed))
+            text = instruction or info.get("lang_goal")
+            goal = text if policy.goal_kind == "language" else goal_obs
+            action = save_affordances(policy, obs, goal, out, instruction=text)
+            result.update({"picture": str(out), "pick": list(action.pick), "place": list(action.place)})
+        if video is not None:
+            frames, score = rollout_frames(policy, env, seed, instruction, goal_obs)
+            save_video(frames, video)
+            result.update({"video": str(video), "frames": len(frames), "score": score})
+    finally:
+        env.close()
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="cliport show", description="Draw affordance heatmaps or an episode video.")
+    p.add_argument("--run", required=True)
+    p.add_argument("--checkpoint", default="last", help="last | best | STEP")
+    p.add_argument("--task", required=True)
+    p.add_argument("--seed", type=int, required=True, help="scene seed")
+    p.add_argument("--split", choices=["train", "val", "test"], default="test", help="env mode of the scene")
+    p.add_argument("--instruction", default=None, help="replace the task's instruction")
+    p.add_argument("--out", default=None, help="affordance picture (PNG)")
+    p.add_argument("--video", default=None, help="rollout video (.mp4 or .gif)")
+    p.add_argument("--data", default=None)
+    p.add_argument("--device", default=None)
+    args = p.parse_args(argv)
+    try:
+        res = show(args.run, args.task, args.seed, args.out, args.video, args.checkpoint, args.instruction,
+                   args.split, args.data, args.device)
+    except (ckpt.CheckpointError, FileNotFoundError, ValueError) as e:
+        print(f"cliport show: {e}", file=sys.stderr)
+        return 1
+    print(res)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
