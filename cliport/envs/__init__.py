@@ -1,0 +1,39 @@
+"""PyBullet simulation of the CLIPort tabletop tasks.
+
+``make(task_id, mode="train", **options)`` builds a gymnasium environment (see
+``CliportEnv``); ``list_tasks()`` lists the task ids; ``policy_input(obs)`` turns an
+observation into the [320, 160, 6] float32 array the policies take.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from . import assets
+from .environment import CliportEnv, pixel_action, pose_to_action
+from .task import ALL_COLORS, COLORS, EVAL_COLORS, TRAIN_COLORS, Goal, SceneError, Task, split_colors
+from .tasks import get_task, list_tasks, register
+
+__all__ = [
+    "make", "policy_input", "list_tasks", "get_task", "register", "CliportEnv", "Task", "Goal", "SceneError",
+    "assets", "pixel_action", "pose_to_action", "COLORS", "TRAIN_COLORS", "EVAL_COLORS", "ALL_COLORS", "split_colors",
+]
+
+
+def make(task_id: str, mode: str = "train", **options) -> CliportEnv:
+    """The environment of task ``task_id`` in ``mode`` ('train', 'val' or 'test'); ``options``
+    go to ``CliportEnv`` (e.g. ``renderer="tiny"``, ``record_cameras=True``, ``hz=240``,
+    ``task_options={...}``)."""
+    return CliportEnv(task_id, mode, **options)
+
+
+def policy_input(obs: dict) -> np.ndarray:
+    """[320, 160, 6] float32: color in 0..255 then the height (metres) three times (C.2)."""
+    try:
+        color, height = obs["color"], obs["height"]
+    except (KeyError, TypeError) as exc:
+        raise ValueError("observation must be a dict with 'color' and 'height'") from exc
+    color = np.asarray(color)
+    height = np.asarray(height, dtype=np.float32)
+    if color.shape != (320, 160, 3) or height.shape != (320, 160):
+        raise ValueError(f"observation shapes must be color (320, 160, 3) and height (320, 160), got {color.shape} and {height.shape}")
+    return np.concatenate([color.astype(np.float32), np.repeat(height[..., None], 3, axis=-1)], axis=-1)
