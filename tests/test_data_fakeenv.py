@@ -3,10 +3,15 @@
 Scene ``seed`` has ``1 + seed % 3`` oracle actions. Seeds with ``seed % 5 == 4`` end with a
 total reward below the success threshold; seeds with ``seed % 7 == 6`` have an oracle that
 gives up (returns None). Each scene draws one bright block whose pixel is the pick pixel.
+
+Two environment variables simulate trouble without changing the generation options (so a
+resumed run is the same command): ``FAKE_ENV_INTERRUPT_SEED`` raises KeyboardInterrupt (a
+kill) when that seed is reset, ``FAKE_ENV_STEP_DELAY`` sleeps that many seconds per step.
 """
 from __future__ import annotations
 
 import math
+import os
 import time
 
 import numpy as np
@@ -16,11 +21,13 @@ from cliport.geometry import BOUNDS, PIXEL_SIZE
 
 class FakeEnv:
     def __init__(self, task: str, split: str, *, fail_all: bool = False, step_delay: float = 0.0,
-                 crash_seed: int | None = None, cameras: bool = False):
+                 crash_seed: int | None = None, interrupt_seed: int | None = None, cameras: bool = False):
         self.task, self.split = task, split
         self.fail_all = fail_all
-        self.step_delay = step_delay
+        self.step_delay = step_delay or float(os.environ.get("FAKE_ENV_STEP_DELAY", "0"))
         self.crash_seed = crash_seed
+        env_seed = os.environ.get("FAKE_ENV_INTERRUPT_SEED")
+        self.interrupt_seed = interrupt_seed if env_seed is None else int(env_seed)
         self.cameras = cameras
         self.resets = 0
         self.camera_config = [{"name": "fake", "image_size": [12, 16]}]
@@ -52,6 +59,8 @@ class FakeEnv:
         self.resets += 1
         if self.crash_seed is not None and seed == self.crash_seed:
             raise RuntimeError(f"simulated crash at seed {seed}")
+        if self.interrupt_seed is not None and seed == self.interrupt_seed:
+            raise KeyboardInterrupt(f"simulated kill at seed {seed}")
         self.seed = int(seed)
         self.rng = np.random.default_rng(self.seed)
         self.n_actions = 1 + self.seed % 3

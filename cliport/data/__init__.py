@@ -1,21 +1,34 @@
 """Demonstrations and datasets: episode files, oracle demo generation, training datasets with
-SE(2) augmentation, multi-task sampling and an episode cache."""
-from cliport.data.augment import AugmentConfig, sample_transform, transform_pixel, warp
-from cliport.data.cache import EpisodeCache
-from cliport.data.dataset import DemoDataset, collate_batch, make_loader, sample_from_episode
-from cliport.data.demos import GenerationError, GenerationReport, dataset_dir, generate, run_episode, split_seed
-from cliport.data.episode import Episode, EpisodeError, Step, read_episode, read_episode_meta, write_episode
-from cliport.data.manifest import dataset_info, load_manifest, verify_dataset
-from cliport.data.multitask import GROUPS, MultiTaskDataset, attr_train_task, group_tasks, is_group
-from cliport.data.sampler import TrainSampler, read_episode_by_seed, seeds, split_dir
+SE(2) augmentation, multi-task sampling and an episode cache.
 
-__all__ = [
-    "AugmentConfig", "sample_transform", "transform_pixel", "warp",
-    "EpisodeCache",
-    "DemoDataset", "collate_batch", "make_loader", "sample_from_episode",
-    "GenerationError", "GenerationReport", "dataset_dir", "generate", "run_episode", "split_seed",
-    "Episode", "EpisodeError", "Step", "read_episode", "read_episode_meta", "write_episode",
-    "dataset_info", "load_manifest", "verify_dataset",
-    "GROUPS", "MultiTaskDataset", "attr_train_task", "group_tasks", "is_group",
-    "TrainSampler", "read_episode_by_seed", "seeds", "split_dir",
-]
+Names are imported on first use, so demo-generation workers never pay for importing torch.
+"""
+from __future__ import annotations
+
+import importlib
+
+_EXPORTS = {
+    "augment": ["AugmentConfig", "sample_transform", "transform_pixel", "warp"],
+    "cache": ["EpisodeCache"],
+    "dataset": ["DemoDataset", "collate_batch", "make_loader", "sample_from_episode"],
+    "demos": ["GenerationError", "GenerationReport", "dataset_dir", "generate", "run_episode", "split_seed"],
+    "episode": ["Episode", "EpisodeError", "Step", "read_episode", "read_episode_meta", "write_episode"],
+    "manifest": ["dataset_info", "load_manifest", "verify_dataset"],
+    "multitask": ["GROUPS", "MultiTaskDataset", "attr_train_task", "group_tasks", "is_group"],
+    "sampler": ["TrainSampler", "read_episode_by_seed", "seeds", "split_dir"],
+}
+_WHERE = {name: module for module, names in _EXPORTS.items() for name in names}
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str):
+    module = _WHERE.get(name)
+    if module is None:
+        raise AttributeError(f"module 'cliport.data' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"cliport.data.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

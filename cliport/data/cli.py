@@ -32,6 +32,8 @@ def demos_main(argv: list[str]) -> int:
     parser.add_argument("--max-failures", type=int, default=None, help="default max(100, 2*N)")
     parser.add_argument("--env-option", action="append", default=[], type=_parse_option, metavar="KEY=VALUE",
                         help="extra keyword for cliport.envs.make (VALUE parsed as JSON when it can be)")
+    parser.add_argument("--env-factory", default=None, metavar="MODULE:FUNCTION",
+                        help="build environments with FUNCTION(task, split, **options) instead of cliport.envs.make")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
 
@@ -46,6 +48,7 @@ def demos_main(argv: list[str]) -> int:
             workers=args.workers,
             cameras=args.cameras,
             env_options=dict(args.env_option),
+            env_factory=args.env_factory,
             max_consecutive_failures=args.max_consecutive_failures,
             max_failures=args.max_failures,
             progress=not args.no_progress,

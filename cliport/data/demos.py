@@ -83,6 +83,8 @@ class GenerationReport:
     n_failures: int
     n_attempts: int
     seeds: list[int] = field(default_factory=list)
+    #: seeds attempted by this call, in the order their results arrived
+    attempted: list[int] = field(default_factory=list)
 
 
 # --------------------------------------------------------------------------------------------
@@ -245,13 +247,10 @@ def _worker_init(task: str, split: str, factory: EnvFactory | str | None, env_op
     for p in sys_path:
         if p not in sys.path:
             sys.path.append(p)
-    if own_process:
-        try:
-            import torch
-
-            torch.set_num_threads(1)
-        except ImportError:  # pragma: no cover
-            pass
+    if own_process:  # one thread per worker: the workers themselves are the parallelism
+        os.environ.setdefault("OMP_NUM_THREADS", "1")
+        if "torch" in sys.modules:
+            sys.modules["torch"].set_num_threads(1)
     _WORKER.clear()
     _WORKER.update(task=task, split=split, factory=_resolve_factory(factory), env_options=env_options, env=None)
 
@@ -528,7 +527,7 @@ def generate(
             k += 1
         return seeds
 
-    attempts = 0
+    attempted: list[int] = []
     try:
         if error is None and next_k != -1:
             if workers == 1:
@@ -539,7 +538,7 @@ def generate(
                         if seed is None:
                             break
                         record(_attempt(seed, str(path), cameras, max_actions))
-                        attempts += 1
+                        attempted.append(seed)
                         chosen, next_k, error = _scan_prefix(folder, n, max_consecutive_failures, max_total)
                         _write_manifest(folder, chosen, n, False, cameras, env_options, desc)
                         update_bar()
@@ -570,7 +569,7 @@ def generate(
                                 s = futures.pop(fut)
                                 pending_seeds.remove(s)
                                 record(fut.result())
-                                attempts += 1
+                                attempted.append(s)
                             chosen, next_k, error = _scan_prefix(folder, n, max_consecutive_failures, max_total)
                             _write_manifest(folder, chosen, n, False, cameras, env_options, desc)
                             update_bar()
@@ -609,6 +608,7 @@ def generate(
         n_episodes=len(chosen),
         n_new=sum(1 for s in chosen if s not in before),
         n_failures=len(folder.failures),
-        n_attempts=attempts,
+        n_attempts=len(attempted),
         seeds=list(chosen),
+        attempted=attempted,
     )

@@ -298,10 +298,17 @@ class MultiTaskDataset(Dataset):
             raise IndexError(f"index {idx} out of range for a dataset of length {self.length}")
         return self.sample(np.random.default_rng([self.seed, self.epoch, int(idx)]))
 
-    def sample(self, rng: np.random.Generator) -> dict[str, Any]:
-        """A task drawn from ``probabilities``, then a sample of that task, all from ``rng``."""
+    def draw(self, rng: np.random.Generator) -> tuple[int, int, int]:
+        """(task index, episode index, action step): a task drawn from ``probabilities``, then
+        a uniform episode of *that* task and a uniform action step of it."""
         k = int(rng.choice(len(self.tasks), p=self.probabilities))
-        s = self.datasets[k].sample(rng)
+        e, t = self.datasets[k].draw(rng)
+        return k, e, t
+
+    def sample(self, rng: np.random.Generator) -> dict[str, Any]:
+        """The sample of :meth:`draw`, augmented with the same ``rng``."""
+        k, e, t = self.draw(rng)
+        s = self.datasets[k].sample(rng, e, t)
         if self.with_task:
             s["task"] = self.tasks[k]
         return s
