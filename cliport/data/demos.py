@@ -19,6 +19,7 @@ file that looks whole, and running the same command again continues where it sto
 from __future__ import annotations
 
 import concurrent.futures as cf
+import dataclasses
 import importlib
 import json
 import multiprocessing
@@ -161,25 +162,39 @@ def _resolve_factory(factory: EnvFactory | str | None) -> EnvFactory:
     return factory
 
 
-def _camera_images(env, obs) -> tuple[np.ndarray, np.ndarray]:
+def _camera_images(env, obs, info) -> tuple[np.ndarray, np.ndarray]:
+    """Raw camera images of the current observation: ``info["cameras"]`` (cliport.envs with
+    ``record_cameras=True``) or ``obs["camera_color"/"camera_depth"]``."""
+    cams = info.get("cameras") if isinstance(info, dict) else None
+    if isinstance(cams, dict) and "color" in cams and "depth" in cams:
+        return np.asarray(cams["color"], np.uint8), np.asarray(cams["depth"], np.float32)
     if "camera_color" in obs and "camera_depth" in obs:
         return np.asarray(obs["camera_color"], np.uint8), np.asarray(obs["camera_depth"], np.float32)
+    raise GenerationError(
+        "cameras=True: the environment gives neither info['cameras'] (cliport.envs: record_cameras=True) "
+        "nor obs['camera_color'/'camera_depth']"
+    )
+
+
+def _camera_description(env) -> Any:
     target = getattr(env, "unwrapped", env)
-    fn = getattr(target, "render_cameras", None)
-    if fn is None:
-        raise GenerationError(
-            "cameras=True: the environment provides neither obs['camera_color'/'camera_depth'] nor render_cameras()"
-        )
-    color, depth = fn()
-    return np.asarray(color, np.uint8), np.asarray(depth, np.float32)
+    cams = getattr(target, "camera_config", None)
+    if cams is None:
+        cams = getattr(target, "cameras", None)
+    if callable(cams):
+        cams = cams()
+    if cams is None:
+        return None
+    out = []
+    for cam in cams if isinstance(cams, (list, tuple)) else [cams]:
+        if dataclasses.is_dataclass(cam):
+            cam = {f.name: getattr(cam, f.name) for f in dataclasses.fields(cam) if not f.name.startswith("_")}
+        out.append(to_json(cam, "camera_config"))
+    return out
 
 
 def _env_description(env, info: dict) -> dict:
-    target = getattr(env, "unwrapped", env)
-    cams = getattr(target, "camera_config", None)
-    if callable(cams):
-        cams = cams()
-    return {"renderer": to_json(info.get("renderer")), "camera_config": to_json(cams, "camera_config")}
+    return {"renderer": to_json(info.get("renderer")), "camera_config": _camera_description(env)}
 
 
 def _step(obs, info, action, reward, cc, cd) -> Step:
@@ -187,7 +202,7 @@ def _step(obs, info, action, reward, cc, cd) -> Step:
     return Step(
         color=np.array(obs["color"], dtype=np.uint8, copy=True),
         height=np.array(obs["height"], dtype=np.float32, copy=True),
-        info=to_json(info, "info"),
+        info=to_json({k: v for k, v in info.items() if k != "cameras"}, "info"),
         action=None if action is None else {k: np.array(action[k], dtype=np.float64).tolist() for k in ("pick", "place")},
         reward=float(reward),
         camera_color=cc,
@@ -214,7 +229,7 @@ def run_episode(env, seed: int, *, cameras: bool = False, max_actions: int | Non
     done = False
     for _ in range(limit):
         action = env.oracle_action()
-        cc, cd = _camera_images(env, obs) if cameras else (None, None)
+        cc, cd = _camera_images(env, obs, info) if cameras else (None, None)
         if action is None:
             reason = "oracle returned no action"
             break
@@ -225,7 +240,7 @@ def run_episode(env, seed: int, *, cameras: bool = False, max_actions: int | Non
         if terminated or truncated:
             done = True
             break
-    cc, cd = _camera_images(env, obs) if cameras else (None, None)
+    cc, cd = _camera_images(env, obs, info) if cameras else (None, None)
     steps.append(_step(obs, info, None, reward_in if steps else 0.0, cc, cd))
     success = total >= SUCCESS_REWARD
     if not success and reason is None:
@@ -480,6 +495,8 @@ def generate(
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     env_options = dict(env_options or {})
+    if cameras and env_factory is None:
+        env_options.setdefault("record_cameras", True)
     max_total = max_failures if max_failures is not None else max(100, 2 * n)
     path = dataset_dir(out, task, split)
     folder = _Folder(path, task, split)
@@ -503,6 +520,12 @@ def generate(
             bar.refresh()
 
     def record(res: dict) -> None:
+        got = res.get("renderer")
+        if got is not None and desc.get("renderer") is not None and got != desc["renderer"]:
+            raise GenerationError(
+                f"{path}: seed {res['seed']} was rendered with {got!r} but the dataset uses {desc['renderer']!r}; "
+                "renderers must not be mixed within a dataset (pass the same renderer option, or use another --out)"
+            )
         if res["success"]:
             folder.successes[res["seed"]] = res
             for key in ("renderer", "camera_config"):
