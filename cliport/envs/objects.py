@@ -36,7 +36,8 @@ __all__ = [
     "GOOGLE_OBJECT_NAMES", "GOOGLE_UNSEEN_TRAIN", "GOOGLE_UNSEEN_EVAL", "GOOGLE_OBJECTS_ENV",
     "BUILTIN_OBJECT_NAMES", "BUILTIN_UNSEEN_TRAIN", "BUILTIN_UNSEEN_EVAL", "REFERENCE_EXTENT",
     "ObjectsFolderMissing", "object_names", "google_objects_folder", "google_object_files",
-    "builtin_object", "builtin_object_urdf", "BuiltinObject",
+    "builtin_object", "builtin_object_urdf", "builtin_object_size", "builtin_object_files", "BuiltinObject",
+    "mesh_vertices",
 ]
 
 #: The 56 Google Scanned Objects of the packing tasks (seen variants use all of them in every mode).
@@ -182,8 +183,8 @@ _BUILTINS: tuple[BuiltinObject, ...] = (
                   params=(0.5, 0.6), description="generated cylinder, upright"),
     BuiltinObject("green capsule", _GEN, collision="mesh", color=(0.35, 0.66, 0.31, 1.0), generator="capsule",
                   params=(0.45, 1.0), description="generated capsule lying flat"),
-    BuiltinObject("yellow ball", _GEN, collision="sphere", color=(0.93, 0.79, 0.28, 1.0), generator="sphere",
-                  description="generated sphere"),
+    BuiltinObject("yellow pyramid", _GEN, color=(0.93, 0.79, 0.28, 1.0), generator="pyramid",
+                  params=(1.0, 0.6), description="generated square pyramid"),
     BuiltinObject("blue cube", _GEN, collision="box", color=(0.31, 0.47, 0.65, 1.0), generator="box",
                   params=(1.0, 1.0, 0.7), description="generated box"),
     BuiltinObject("orange hex nut", _GEN, color=(0.95, 0.56, 0.17, 1.0), generator="hex_nut",
@@ -207,7 +208,7 @@ _BUILTINS: tuple[BuiltinObject, ...] = (
 BUILTIN_OBJECT_NAMES: tuple[str, ...] = tuple(o.name for o in _BUILTINS)
 #: Unseen split of the built-in objects: 13 training names, 7 evaluation names (disjoint).
 BUILTIN_UNSEEN_TRAIN: tuple[str, ...] = (
-    "rubber duck", "mug", "jenga block", "soccer ball", "red can", "yellow ball",
+    "rubber duck", "mug", "jenga block", "soccer ball", "red can", "yellow pyramid",
     "blue cube", "orange hex nut", "purple star block", "cyan arch", "gray angle bracket", "brown plank",
     "stanford bunny",
 )
@@ -247,6 +248,11 @@ def _pybullet_data_dir() -> Path:
     import pybullet_data
 
     return Path(pybullet_data.getDataPath())
+
+
+def mesh_vertices(path: str | os.PathLike) -> np.ndarray:
+    """``[V, 3]`` vertices of a Wavefront OBJ file (its ``v`` lines)."""
+    return _obj_vertices(str(path)).copy()
 
 
 @lru_cache(maxsize=None)
@@ -314,7 +320,7 @@ def _vec(v) -> str:
     return " ".join(_fmt(float(x)) for x in v)
 
 
-def _urdf(name, visual_geom, collision_geoms, xyz, rpy, color, inertia):
+def _urdf(name, visual_geom, collision_geoms, xyz, rpy, color, inertia, rolling: float = 0.0001):
     mat = f'<material name="object-color"><color rgba="{_vec(color)}"/></material>' if color is not None else ""
     cols = "".join(
         f'<collision><origin xyz="{_vec(cxyz)}" rpy="{_vec(crpy)}"/><geometry>{g}</geometry></collision>'
@@ -324,7 +330,7 @@ def _urdf(name, visual_geom, collision_geoms, xyz, rpy, color, inertia):
     return f"""<?xml version="1.0"?>
 <robot name="{name}">
   <link name="baseLink">
-    <contact><lateral_friction value="1.0"/><rolling_friction value="0.0001"/><spinning_friction value="0.001"/></contact>
+    <contact><lateral_friction value="1.0"/><rolling_friction value="{_fmt(rolling)}"/><spinning_friction value="0.001"/></contact>
     <inertial><origin xyz="0 0 0" rpy="0 0 0"/><mass value="0.1"/>
       <inertia ixx="{_fmt(ixx)}" ixy="0" ixz="0" iyy="{_fmt(iyy)}" iyz="0" izz="{_fmt(izz)}"/></inertial>
     <visual><origin xyz="{_vec(xyz)}" rpy="{_vec(rpy)}"/><geometry>{visual_geom}</geometry>{mat}</visual>
@@ -371,15 +377,23 @@ def builtin_object_files(name: str) -> dict[str, str]:
             cols = [(f'<box size="{_vec(size)}"/>', (0, 0, 0), (0, 0, 0))]
         elif obj.collision == "sphere":
             cols = [(f'<sphere radius="{_fmt(float(size.max()) / 2)}"/>', (0, 0, 0), (0, 0, 0))]
+            # a ball that rolls away never rests in a box: rolling friction stops it
+            return {f"{slug}.urdf": _urdf(slug, vis, cols, xyz, obj.rpy, color, _box_inertia(size), rolling=0.01)}
         else:  # pragma: no cover - catalog is fixed
             raise ValueError(f"built-in object {name!r}: unknown collision {obj.collision!r}")
         return {f"{slug}.urdf": _urdf(slug, vis, cols, xyz, obj.rpy, color, _box_inertia(size))}
 
     # generated objects
-    if obj.generator == "sphere":
-        r = e / 2
-        g = f'<sphere radius="{_fmt(r)}"/>'
-        return {f"{slug}.urdf": _urdf(slug, g, [(g, (0, 0, 0), (0, 0, 0))], (0, 0, 0), (0, 0, 0), color, _box_inertia((e, e, e)))}
+    if obj.generator == "pyramid":
+        h = obj.params[1] * e
+        base = [(-e / 2, -e / 2), (e / 2, -e / 2), (e / 2, e / 2), (-e / 2, e / 2)]
+        verts = [(x, y, -h / 2) for x, y in base] + [(0.0, 0.0, h / 2)]
+        faces = [(0, 2, 1), (0, 3, 2), (0, 1, 4), (1, 2, 4), (2, 3, 4), (3, 0, 4)]
+        mesh = "o pyramid\n" + "".join(f"v {_vec(v)}\n" for v in verts) + "".join(
+            f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in faces)
+        vis = '<mesh filename="pyramid.obj" scale="1 1 1"/>'
+        return {f"{slug}.urdf": _urdf(slug, vis, [(vis, (0, 0, 0), (0, 0, 0))], (0, 0, 0), (0, 0, 0), color,
+                                      _box_inertia((e, e, h))), "pyramid.obj": mesh}
     if obj.generator == "box":
         size = np.asarray(obj.params) * e / max(obj.params)
         g = f'<box size="{_vec(size)}"/>'
@@ -449,6 +463,37 @@ def _capsule_mesh(r: float, half: float, n: int = 16, rings: int = 4):
         last = (m - 1) * n
         faces.append((i_tip1, last + j, last + (j + 1) % n))
     return verts, faces
+
+
+@lru_cache(maxsize=None)
+def _builtin_size(name: str) -> tuple[float, float, float]:
+    obj = builtin_object(name)
+    e = REFERENCE_EXTENT
+    if obj.source == _PD:
+        verts = _obj_vertices(str(_pybullet_data_dir() / obj.visual_mesh)) * np.asarray(obj.scale)
+        pts = verts @ _rpy_matrix(obj.rpy).T
+        ext = pts.max(0) - pts.min(0)
+        return tuple(float(x) for x in ext * e / ext.max())
+    if obj.generator == "pyramid":
+        return (e, e, obj.params[1] * e)
+    if obj.generator == "box":
+        return tuple(float(x) for x in np.asarray(obj.params) * e / max(obj.params))
+    if obj.generator == "cylinder":
+        r, h = obj.params[0] * e, obj.params[1] * e
+        return (2 * r, 2 * r, h)
+    if obj.generator == "capsule":
+        d, length = obj.params[0] * e, obj.params[1] * e
+        return (length, d, d)
+    pieces, height = _generated_pieces(obj.generator)
+    allp = np.concatenate([np.asarray(p) for p in pieces])
+    ext = allp.max(0) - allp.min(0)
+    return (float(ext[0]), float(ext[1]), float(height))
+
+
+def builtin_object_size(name: str) -> np.ndarray:
+    """Extents (x, y, z) in metres of a built-in object's bounding box at globalScaling 1 (its
+    largest extent is ``REFERENCE_EXTENT``), centred on the body origin."""
+    return np.array(_builtin_size(name))
 
 
 def builtin_object_urdf(name: str) -> str:
