@@ -143,7 +143,10 @@ def test_spec_validation_of_weights(tmp_path):
     with pytest.raises(SpecError, match="precision"):
         VISION_ENCODERS.validate({"type": "clip_rn50", "precision": "fp8"})
     resolved = VISION_ENCODERS.validate({"type": "imagenet_rn50", "weights": "imagenet1k_v1"})
-    assert resolved == {"type": "imagenet_rn50", "weights": "imagenet1k_v1", "frozen": True, "normalization": "imagenet"}
+    assert resolved == {"type": "imagenet_rn50", "weights": "imagenet1k_v1", "frozen": True,
+                        "normalization": "imagenet", "bn_stats": "frozen"}
+    with pytest.raises(SpecError, match="bn_stats"):
+        VISION_ENCODERS.validate({"type": "clip_rn50", "bn_stats": "drift"})
     with pytest.raises(SpecError, match="projection"):
         TEXT_ENCODERS.validate({"type": "distilbert", "projection": 0})
 
@@ -179,6 +182,8 @@ def test_clip_loads_local_state_dict(tmp_path):
     assert trainable.text.token_embedding.weight.grad is not None
     assert any(n.startswith("text.transformer") for n in trainable.state_dict())
 
+    os.remove(path)  # 400 MB each; pytest keeps recent temporary folders
+    os.remove(pt)
     bad = tmp_path / "bad.safetensors"
     save_file({"visual.conv1.weight": torch.zeros(1)}, str(bad))
     with pytest.raises(ValueError, match="bad.safetensors"):
@@ -204,6 +209,7 @@ def test_clip_loads_openai_torchscript_archive(tmp_path):
         expected = reference.visual.forward_intermediates(x, intermediates_only=True)["image_intermediates"]
     for got, want in zip(vision(x), expected):
         torch.testing.assert_close(got, want)
+    os.remove(path)
 
 
 @pytest.mark.slow
@@ -293,6 +299,21 @@ def test_imagenet_rn50_loads_local_state_dict(tmp_path):
     enc.train()
     enc(x)[-1].mean().backward()
     assert enc.resnet.conv1.weight.grad is not None
+
+
+def test_bn_stats_update_reproduces_the_original_drift():
+    enc = VISION_ENCODERS.build({"type": "imagenet_rn50", "weights": None, "bn_stats": "update"})
+    assert enc.shared_entry is None and enc.frozen
+    assert not any(p.requires_grad for p in enc.parameters())
+    assert "resnet.bn1.running_mean" in enc.state_dict()  # the drifted statistics are checkpointed
+    before = enc.resnet.bn1.running_mean.clone()
+    enc.eval()
+    enc(_rgb(2, 32, seed=6))
+    assert torch.equal(enc.resnet.bn1.running_mean, before)
+    enc.train()
+    out = enc(_rgb(2, 32, seed=6))
+    assert not torch.equal(enc.resnet.bn1.running_mean, before)
+    assert not out[-1].requires_grad
 
 
 def test_imagenet_named_weights_offline_give_clear_error(tmp_path, monkeypatch):

@@ -42,6 +42,8 @@ CLIP_MODEL_NAME = "RN50-quickgelu"
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 _FAMILY = f"open_clip:{CLIP_MODEL_NAME}"
+# open_clip's tags for RN50-quickgelu, to validate specs without importing open_clip.
+_KNOWN_TAGS = ("openai", "yfcc15m", "cc12m")
 # Entries of OpenAI's checkpoints that are not tensors of the model.
 _OPENAI_EXTRA_KEYS = ("input_resolution", "context_length", "vocab_size", "attn_mask")
 
@@ -139,7 +141,7 @@ def clip_convert(model: nn.Module, dtype: torch.dtype) -> None:
 
 def _validate_weights(resolved: dict, path: str) -> None:
     weights = resolved.get("weights")
-    if weights is None or weights in clip_tags() or os.path.isfile(weights):
+    if weights is None or weights in _KNOWN_TAGS or os.path.isfile(weights) or weights in clip_tags():
         return
     raise SpecError(
         f"{path}.weights" if path else "weights",
@@ -189,6 +191,10 @@ class ClipRN50(FrozenHolder):
     ``forward(rgb)`` takes RGB normalised with :attr:`mean`/:attr:`std`, ``[N, 3, H, W]``, and
     returns float32 ``[stem (after its avgpool), layer1, layer2, layer3, layer4]`` at strides
     4, 4, 8, 16, 32 with :attr:`out_channels` ``[64, 256, 512, 1024, 2048]``.
+
+    ``bn_stats: update`` reproduces the original code, where a frozen CLIP's BatchNorm layers
+    followed the stream's train mode and updated their running statistics (no gradients); it
+    needs a private, checkpointed copy instead of the shared one.
     """
 
     mean = CLIP_MEAN
@@ -201,17 +207,23 @@ class ClipRN50(FrozenHolder):
         weights: str | None = "openai",
         frozen: bool = True,
         precision: Literal["fp32", "fp16", "bf16"] = "fp32",
+        bn_stats: Literal["frozen", "update"] = "frozen",
     ):
         super().__init__()
         self.weights = weights
         self.frozen = frozen
         self.precision = precision
-        if frozen:
+        self.bn_stats = bn_stats
+        if frozen and bn_stats == "frozen":
             self._hold(_shared_clip(weights, precision))
             visual = self.shared.visual
         else:
+            # Trainable, or frozen with the original's BatchNorm behaviour: a private copy whose
+            # BatchNorm layers follow .train()/.eval() (and whose statistics are checkpointed).
             self._hold(None)
             self.visual = _trainable_clip(weights, precision).visual
+            if frozen:
+                self.visual.requires_grad_(False)
             visual = self.visual
         self.out_channels = [visual.bn3.num_features] + [layer[-1].bn3.num_features for layer in
                                                           (visual.layer1, visual.layer2, visual.layer3, visual.layer4)]
@@ -220,7 +232,7 @@ class ClipRN50(FrozenHolder):
     @property
     def backbone(self) -> nn.Module:
         """The open_clip ``ModifiedResNet`` in use (the shared one when frozen)."""
-        return self.shared.visual if self.frozen else self.visual
+        return self.shared.visual if self.shared_entry is not None else self.visual
 
     def forward(self, rgb: torch.Tensor) -> list[torch.Tensor]:
         _check_rgb(rgb, type(self).__name__)
@@ -234,7 +246,8 @@ class ClipRN50(FrozenHolder):
         return [f.float() for f in feats]
 
     def extra_repr(self) -> str:
-        return f"weights={self.weights!r}, frozen={self.frozen}, precision={self.precision!r}"
+        return (f"weights={self.weights!r}, frozen={self.frozen}, precision={self.precision!r}, "
+                f"bn_stats={self.bn_stats!r}")
 
 
 class _ClipTextTower(nn.Module):

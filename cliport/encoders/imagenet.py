@@ -36,6 +36,8 @@ __all__ = ["ImageNetRN50", "IMAGENET_MEAN", "IMAGENET_STD", "load_resnet50", "re
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 _FAMILY = "torchvision:resnet50"
+# torchvision's ResNet50_Weights names, to validate specs without importing torchvision.models.
+_KNOWN_NAMES = ("IMAGENET1K_V1", "IMAGENET1K_V2", "DEFAULT")
 
 
 def resnet50_weight_names() -> list[str]:
@@ -106,7 +108,7 @@ def load_resnet50(weights: str | None, *, seeded: bool = False) -> nn.Module:
 
 def _validate(resolved: dict, path: str) -> None:
     weights = resolved.get("weights")
-    if weights is None or _weights_enum(weights) is not None or os.path.isfile(weights):
+    if weights is None or weights.upper() in _KNOWN_NAMES or os.path.isfile(weights) or _weights_enum(weights):
         return
     raise SpecError(
         f"{path}.weights" if path else "weights",
@@ -130,7 +132,8 @@ class ImageNetRN50(FrozenHolder):
     strides 4, 4, 8, 16, 32 with :attr:`out_channels` ``[64, 256, 512, 1024, 2048]``.
 
     ``normalization`` picks :attr:`mean`/:attr:`std`: ``imagenet`` (the statistics the weights
-    were trained with) or ``clip`` (what the original code fed this network).
+    were trained with) or ``clip`` (what the original code fed this network). ``bn_stats:
+    update`` reproduces the original's BatchNorm statistics drift (see ``clip_rn50``).
     """
 
     validate_spec = staticmethod(_validate)
@@ -141,13 +144,15 @@ class ImageNetRN50(FrozenHolder):
         weights: str | None = "IMAGENET1K_V1",
         frozen: bool = True,
         normalization: Literal["imagenet", "clip"] = "imagenet",
+        bn_stats: Literal["frozen", "update"] = "frozen",
     ):
         super().__init__()
         self.weights = weights
         self.frozen = frozen
         self.normalization = normalization
+        self.bn_stats = bn_stats
         self.mean, self.std = (IMAGENET_MEAN, IMAGENET_STD) if normalization == "imagenet" else (CLIP_MEAN, CLIP_STD)
-        if frozen:
+        if frozen and bn_stats == "frozen":
             enum = _weights_enum(weights) if weights is not None and not os.path.isfile(weights) else None
             source = ("name", enum.name) if enum is not None else source_id(weights)
             self._hold(shared_model(_FAMILY, source, lambda: load_resnet50(weights, seeded=True), device="cpu"))
@@ -155,6 +160,8 @@ class ImageNetRN50(FrozenHolder):
         else:
             self._hold(None)
             self.resnet = load_resnet50(weights)
+            if frozen:  # bn_stats: update (the original): private copy, BatchNorm follows .train()
+                self.resnet.requires_grad_(False)
             net = self.resnet
         self.out_channels = [net.bn1.num_features] + [layer[-1].bn3.num_features for layer in
                                                        (net.layer1, net.layer2, net.layer3, net.layer4)]
@@ -162,7 +169,7 @@ class ImageNetRN50(FrozenHolder):
 
     @property
     def backbone(self) -> nn.Module:
-        return self.shared if self.frozen else self.resnet
+        return self.shared if self.shared_entry is not None else self.resnet
 
     def forward(self, rgb: torch.Tensor) -> list[torch.Tensor]:
         _check_rgb(rgb, type(self).__name__)
@@ -176,4 +183,5 @@ class ImageNetRN50(FrozenHolder):
         return [f.float() for f in feats]
 
     def extra_repr(self) -> str:
-        return f"weights={self.weights!r}, frozen={self.frozen}, normalization={self.normalization!r}"
+        return (f"weights={self.weights!r}, frozen={self.frozen}, normalization={self.normalization!r}, "
+                f"bn_stats={self.bn_stats!r}")
