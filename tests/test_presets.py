@@ -217,7 +217,7 @@ def test_third_party_fusion_registers_and_builds_from_a_spec():
                 super().__init__()
                 self.temperature = temperature
                 self.proj = nn.Linear(vector_dim, channels) if vector_dim else None
-                self.out_channels = channels
+                self.channels = self.out_channels = channels
 
             def forward(self, x1, x2):
                 if x2.dim() == 2 and self.proj is not None:
