@@ -3,6 +3,7 @@ one shared frozen copy per process, freezing, instruction caching and offline er
 import copy
 import gc
 import os
+import sys
 import warnings
 
 import pytest
@@ -168,8 +169,8 @@ def test_clip_loads_local_state_dict(tmp_path):
         expected = reference.visual.forward_intermediates(x, intermediates_only=True)["image_intermediates"]
         expected_text = reference.encode_text(text.tokenize(["put the blue block on the green one"]))
     for got, want in zip(vision(x), expected):
-        torch.testing.assert_close(got, want)
-    torch.testing.assert_close(text.encode(["put the blue block on the green one"]).sentence, expected_text)
+        assert torch.equal(got, want)
+    assert torch.equal(text.encode(["put the blue block on the green one"]).sentence, expected_text)
 
     # The same weights as a torch file, trainable: its own module with gradients.
     pt = tmp_path / "clip_rn50.pt"
@@ -292,7 +293,7 @@ def test_imagenet_rn50_loads_local_state_dict(tmp_path):
         enc = VISION_ENCODERS.build({"type": "imagenet_rn50", **spec})
         enc.eval()
         for got, want in zip(enc(x), expected):
-            torch.testing.assert_close(got, want)
+            assert torch.equal(got, want)
     # trainable: an ordinary module, gradients reach the backbone, no classifier kept
     assert enc.shared_entry is None and "resnet.layer4.2.conv3.weight" in enc.state_dict()
     assert not any(k.startswith("resnet.fc") for k in enc.state_dict())
@@ -468,3 +469,9 @@ def test_distilbert_named_weights_offline_give_clear_error(bert_files, tmp_path,
     assert "'distilbert-base-uncased'" in message and str(tmp_path) in message and "text.weights" in message
     with pytest.raises(WeightsNotFoundError, match=r"text\.tokenizer"):
         TEXT_ENCODERS.build({"type": "distilbert", "weights": None, "tokenizer": "no-such/tokenizer-xyz"}, "text")
+
+
+def test_distilbert_without_transformers_names_the_extra(bert_files, monkeypatch):
+    monkeypatch.setitem(sys.modules, "transformers", None)  # as if not installed
+    with pytest.raises(ImportError, match=r"pip install cliport\[bert\]"):
+        DistilBert(weights=None, tokenizer=bert_files["vocab"])
