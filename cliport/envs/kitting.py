@@ -30,7 +30,7 @@ __all__ = [
     "MESH_UNIT_XY", "MESH_HEIGHT_UNITS", "OBJECT_SCALE", "HOLE_SCALE", "OBJECT_MASS",
     "KIT_SIZE", "KIT_COLOR", "HOLE_COLOR", "KIT_HOLES", "HOLE_Z",
     "shape_index", "shape_pieces", "shape_outline", "shape_mesh", "collision_pieces",
-    "shape_area", "shape_footprint_radius", "shape_obj_text", "collision_obj_text",
+    "shape_area", "shape_size", "shape_footprint_radius", "shape_obj_text", "collision_obj_text",
     "extrusion_mesh", "extrusion_obj_text", "prisms_obj_text", "shape_urdf_text", "shape_asset_files",
     "kit_urdf_text", "shape_asset_name", "shape_urdf", "kit_urdf",
 ]
@@ -327,6 +327,14 @@ def shape_area(index: int | str) -> float:
         x, y = poly[:, 0], poly[:, 1]
         total += 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
     return total
+
+
+def shape_size(index: int | str, hole: bool = False) -> tuple[float, float, float]:
+    """Bounding-box extents (x, y, z) in metres of the loaded shape (or its hole marker)."""
+    allp = np.concatenate(shape_pieces(index))
+    ext = allp.max(0) - allp.min(0)
+    sz = (HOLE_SCALE if hole else OBJECT_SCALE)[2] * MESH_HEIGHT_UNITS
+    return (float(ext[0]) * OBJECT_SCALE[0], float(ext[1]) * OBJECT_SCALE[1], float(sz))
 
 
 def shape_footprint_radius(index: int | str) -> float:

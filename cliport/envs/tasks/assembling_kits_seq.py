@@ -62,6 +62,9 @@ class AssemblingKitsSeq(Task):
     0-13 in train mode and 14-19 otherwise; "all": 0-19 always), ``n_objects`` (5)."""
 
     max_steps = 7
+    #: lift, carry and retreat at 0.004 (the core default 0.01 retreats 9 mm per step right after the
+    #: release, and the tip, still touching the object, drags it by 1-4 cm)
+    primitive_options = {"speed": 0.004}
     completion = "done assembling kit."
     color_split: str = "unseen"
     shape_split: str = "split"
@@ -81,7 +84,7 @@ class AssemblingKitsSeq(Task):
         if not 1 <= n <= len(kitting.KIT_HOLES):
             raise ValueError(f"n_objects must be in 1..{len(kitting.KIT_HOLES)}, got {n}")
         kit_pose = self.random_pose_or_fail(env, kitting.KIT_SIZE, rng)
-        env.add_object(kitting.kit_urdf(), kit_pose, category="fixed")
+        env.add_object(kitting.kit_urdf(), kit_pose, category="fixed", size=kitting.KIT_SIZE)
 
         pool = np.asarray(self.shape_pool())
         if self.homogeneous:
@@ -97,7 +100,8 @@ class AssemblingKitsSeq(Task):
             pos = apply(kit_pose, np.asarray(kitting.KIT_HOLES[i], dtype=np.float64))
             theta = rng.random() * 2 * math.pi
             target = yaw_pose(pos, theta)
-            env.add_object(kitting.shape_urdf(shapes[i], hole=True), target, category="fixed")
+            env.add_object(kitting.shape_urdf(shapes[i], hole=True), target, category="fixed",
+                           size=kitting.shape_size(shapes[i], hole=True))
             targets.append(target)
         words = spatial_words([t[0] for t in targets], shapes)
 
@@ -105,7 +109,8 @@ class AssemblingKitsSeq(Task):
         objs = []
         for i in range(n):
             pose = self.random_pose_or_fail(env, OBJECT_SAMPLE_SIZE, rng)
-            body = env.add_object(kitting.shape_urdf(shapes[i]), pose, color=COLORS[color_names[i]])
+            body = env.add_object(kitting.shape_urdf(shapes[i]), pose, color=COLORS[color_names[i]],
+                                  size=kitting.shape_size(shapes[i]))
             objs.append((body, kitting.SHAPE_SYMMETRY[shapes[i]]))
 
         for i in rng.permutation(n):

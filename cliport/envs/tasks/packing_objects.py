@@ -104,6 +104,9 @@ class PackingObjects(Task):
     (built-in objects: largest extent = largest leaf side x this)."""
 
     max_steps = 6
+    #: lift, carry and retreat at 0.004 (the core default 0.01 retreats 9 mm per step right after the
+    #: release, and the tip, still touching the object, drags it by 1-4 cm)
+    primitive_options = {"speed": 0.004}
     completion = "done packing objects."
     catalog: str = "builtin"
     split: str = "seen"
@@ -133,7 +136,8 @@ class PackingObjects(Task):
         zone_size = (float(rng.uniform(lo, hi)), float(rng.uniform(lo, hi)), float(self.container_height))
         zone_pose = self.random_pose_or_fail(env, zone_size, rng)
         half = tuple(s / 2 for s in zone_size)
-        env.add_object(assets.fill_template("container", DIM=zone_size, HALF=half), zone_pose, category="fixed")
+        env.add_object(assets.fill_template("container", DIM=zone_size, HALF=half), zone_pose, category="fixed",
+                       size=zone_size)
 
         leaves = kd_leaves(zone_size, rng)
         chosen, category = self.choose_objects(names, len(leaves), rng)
@@ -200,10 +204,10 @@ class PackingObjects(Task):
             mesh, texture = objects.google_object_files(name, self.objects_dir)
             scale = leaf_max * self.scale_factor
             urdf = assets.fill_template("google-object", FNAME=str(mesh), SCALE=(scale, scale, scale))
-            body = env.add_object(urdf, pose)
+            verts = objects.mesh_vertices(mesh) * scale
+            body = env.add_object(urdf, pose, size=tuple(verts.max(0) - verts.min(0)))
             tex = env.client.loadTexture(str(texture))
             env.client.changeVisualShape(body, -1, textureUniqueId=tex, rgbaColor=[1, 1, 1, 1])
-            verts = objects.mesh_vertices(mesh) * scale
             return body, grid_points(verts.min(0), verts.max(0))
         extent = leaf_max * self.builtin_fit
         g = extent / objects.REFERENCE_EXTENT

@@ -37,6 +37,9 @@ class PackingShapes(Task):
     """Options: ``n_objects`` (5), ``container_xy`` ((0.10, 0.15): range of the box's sides)."""
 
     max_steps = 1
+    #: lift, carry and retreat at 0.004 (the core default 0.01 retreats 9 mm per step right after the
+    #: release, and the tip, still touching the object, drags it by 1-4 cm)
+    primitive_options = {"speed": 0.004}
     completion = "done packing shapes."
     n_objects: int = 5
     container_xy: tuple = (0.10, 0.15)
@@ -55,12 +58,14 @@ class PackingShapes(Task):
         zone_size = (float(rng.uniform(lo, hi)), float(rng.uniform(lo, hi)), float(self.container_height))
         zone_pose = self.random_pose_or_fail(env, zone_size, rng)
         half = tuple(s / 2 for s in zone_size)
-        env.add_object(assets.fill_template("container", DIM=zone_size, HALF=half), zone_pose, category="fixed")
+        env.add_object(assets.fill_template("container", DIM=zone_size, HALF=half), zone_pose, category="fixed",
+                       size=zone_size)
 
         objs, points = [], {}
         for i in range(n):
             pose = self.random_pose_or_fail(env, OBJECT_SAMPLE_SIZE, rng)
-            body = env.add_object(kitting.shape_urdf(shapes[i]), pose, color=colors[i % len(colors)])
+            body = env.add_object(kitting.shape_urdf(shapes[i]), pose, color=colors[i % len(colors)],
+                                  size=kitting.shape_size(shapes[i]))
             points[body] = shape_points(shapes[i])
             objs.append((body, 0.0))
 
