@@ -383,6 +383,7 @@ def _stacking_stand():
 HANOI_ROD_RADIUS, HANOI_ROD_LENGTH = 0.005, 0.05
 #: (outer radius, inner radius, thickness) of hanoi disks 0 (smallest, top), 1 and 2
 HANOI_DISKS = ((0.024, 0.0115, 0.014), (0.032, 0.0115, 0.014), (0.040, 0.0115, 0.014))
+HANOI_SEGMENTS = 6
 
 
 @register("hanoi-stand")
@@ -401,10 +402,13 @@ def _hanoi_stand():
 
 
 def _hanoi_disk(i: int):
+    """Ring: a 24-segment visual annulus; collision is a hexagonal frame of 6 boxes whose faces
+    touch the inner and outer radii (it covers the visual ring and keeps contacts few)."""
     outer, inner, thick = HANOI_DISKS[i]
     parts = []
     for size, xyz, rpy in ring_boxes(inner, outer, -thick / 2, thick / 2, 24):
         parts.append(visual(box_geometry(size), xyz, rpy, rgba=WHITE))
+    for size, xyz, rpy in ring_boxes(inner, outer, -thick / 2, thick / 2, HANOI_SEGMENTS):
         parts.append(collision(box_geometry(size), xyz, rpy))
     mass = 0.02 * (i + 1)
     izz = 0.5 * mass * (outer**2 + inner**2)

@@ -35,6 +35,12 @@ ACTION_LOW = np.append(POSITION_LOW, -YAW_LIMIT).astype(np.float32)
 ACTION_HIGH = np.append(POSITION_HIGH, YAW_LIMIT).astype(np.float32)
 RENDERERS = ("auto", "egl", "tiny")
 
+# The EGL plugin keeps process-wide state: disconnecting one client that loaded it breaks
+# rendering in every other such client. A closed environment's client is therefore emptied
+# and kept until the last EGL client of the process closes, and then they all disconnect.
+_EGL_OPEN: set[int] = set()
+_EGL_DEFERRED: list = []
+
 
 @contextlib.contextmanager
 def _quiet_stdout():
@@ -158,6 +164,7 @@ class CliportEnv(gym.Env):
                 with _quiet_stdout():
                     plugin = self.client.loadPlugin(loader.get_filename(), "_eglRendererPlugin")
             if plugin is not None and plugin >= 0:
+                _EGL_OPEN.add(id(self))
                 return "egl", pybullet.ER_BULLET_HARDWARE_OPENGL
             if choice == "egl":
                 raise RuntimeError("the EGL renderer plugin of the pybullet wheel could not be loaded")
@@ -422,12 +429,24 @@ class CliportEnv(gym.Env):
         return color
 
     def close(self) -> None:
-        if not self._closed:
-            self._closed = True
+        if self._closed:
+            return
+        self._closed = True
+        self.robot = self.ee = None
+        if self.renderer != "egl":
+            _disconnect(self.client)
+            return
+        _EGL_OPEN.discard(id(self))
+        if _EGL_OPEN:
             try:
-                self.client.disconnect()
+                self.client.resetSimulation()
             except Exception:
                 pass
+            _EGL_DEFERRED.append(self.client)
+            return
+        for client in _EGL_DEFERRED + [self.client]:
+            _disconnect(client)
+        _EGL_DEFERRED.clear()
 
     def _check_open(self):
         if self._closed:
@@ -438,6 +457,13 @@ class CliportEnv(gym.Env):
             self.close()
         except Exception:
             pass
+
+
+def _disconnect(client) -> None:
+    try:
+        client.disconnect()
+    except Exception:
+        pass
 
 
 def _yaw_quat(yaw: float):
