@@ -143,6 +143,7 @@ class CliportEnv(gym.Env):
         self.ee = None
         self.obj_ids: dict[str, list[int]] = {"fixed": [], "rigid": [], "deformable": []}
         self.object_sizes: dict[int, tuple[float, float, float]] = {}
+        self.object_colors: dict[int, tuple[float, float, float, float]] = {}
         self.sim_steps = 0
         self.steps = 0
         self.seed_used: int | None = None
@@ -178,6 +179,7 @@ class CliportEnv(gym.Env):
         c.setTimeStep(1.0 / self.hz)
         self.obj_ids = {"fixed": [], "rigid": [], "deformable": []}
         self.object_sizes = {}
+        self.object_colors = {}
         self._true_image = None
         self.plane_id = c.loadURDF(assets.path("plane"), [0, 0, -0.001], useFixedBase=True)
         self.workspace_id = c.loadURDF(assets.path("workspace"), [0.5, 0, 0], useFixedBase=True)
@@ -210,9 +212,12 @@ class CliportEnv(gym.Env):
         return body
 
     def set_color(self, body: int, color) -> None:
+        """Recolor every visual shape of ``body`` (RGB or RGBA, 0..1); remembered in
+        ``object_colors`` (PyBullet's getVisualShapeData keeps reporting the URDF color)."""
         rgba = tuple(float(x) for x in color) + ((1.0,) if len(color) == 3 else ())
         for shape in self.client.getVisualShapeData(body):
             self.client.changeVisualShape(body, shape[1], rgbaColor=rgba)
+        self.object_colors[body] = rgba
 
     def all_object_ids(self) -> list[int]:
         return [i for ids in self.obj_ids.values() for i in ids]
