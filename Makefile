@@ -3,7 +3,8 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.cliport-installed
-PYTEST_ARGS ?=
+# Two pytest-xdist workers (one torch thread each) on the 2-core machines this runs on.
+PYTEST_ARGS ?= -n 2 --durations=25
 
 .PHONY: install test test-fast quickstart clean
 

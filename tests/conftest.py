@@ -14,5 +14,7 @@ def _torch_threads():
     except ImportError:  # pragma: no cover
         yield
         return
-    torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+    # Under pytest-xdist each worker gets one thread, so the workers do not oversubscribe the cores.
+    threads = 1 if os.environ.get("PYTEST_XDIST_WORKER") else min(2, os.cpu_count() or 1)
+    torch.set_num_threads(max(1, threads))
     yield
