@@ -84,6 +84,27 @@ def _overlap(a, b):
     return abs(a[0] - b[0]) < 10 and abs(a[1] - b[1]) < 10
 
 
+@pytest.mark.parametrize("mode", ["bilinear", "nearest"])
+def test_warp_matches_grid_sample_reference(mode):
+    import torch.nn.functional as F
+
+    rng = np.random.default_rng(5)
+    img = torch.from_numpy(rng.uniform(0, 255, size=(2, 6, 320, 160)).astype(np.float32))
+    m = transform_matrix(0.613, (12.3, -7.7), (80, 160))
+    inv = np.linalg.inv(m)
+    ys, xs = np.meshgrid(np.arange(320.0), np.arange(160.0), indexing="ij")
+    sx = inv[0, 0] * xs + inv[0, 1] * ys + inv[0, 2]
+    sy = inv[1, 0] * xs + inv[1, 1] * ys + inv[1, 2]
+    grid = torch.from_numpy(np.stack([sx * 2 / 159 - 1, sy * 2 / 319 - 1], -1)).float()[None].expand(2, -1, -1, -1)
+    ref = F.grid_sample(img, grid, mode=mode, padding_mode="zeros", align_corners=True)
+    out = warp(img, m, mode)
+    if mode == "bilinear":
+        torch.testing.assert_close(out, ref, atol=2e-2, rtol=1e-3)  # grid_sample takes float32 coordinates
+    else:
+        assert (out == ref).float().mean() > 0.999
+    np.testing.assert_array_equal(warp(img.numpy(), m, mode), out.numpy())
+
+
 def test_warp_zero_border_and_identity():
     img = torch.full((3, 320, 160), 100.0)
     m = transform_matrix(0.0, (40.0, 0.0), (80, 160))  # shift right by 40 columns

@@ -131,6 +131,20 @@ def test_resume_rejects_changed_options(tmp_path):
         _gen(tmp_path, "train", 1)
 
 
+def test_one_generator_per_folder(tmp_path):
+    from cliport.data.demos import _lock_folder
+
+    folder = tmp_path / f"{TASK}-train"
+    folder.mkdir()
+    held = _lock_folder(folder)
+    try:
+        with pytest.raises(GenerationError, match="another demo generation"):
+            _gen(tmp_path, "train", 2)
+    finally:
+        held.close()
+    assert _gen(tmp_path, "train", 2).n_episodes == 2
+
+
 def test_oracle_that_keeps_failing_stops_with_error(tmp_path):
     with pytest.raises(GenerationError, match="5 consecutive") as e:
         _gen(tmp_path, "train", 3, env_options={"fail_all": True}, max_consecutive_failures=5)

@@ -25,11 +25,10 @@ from typing import Any, Sequence
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from cliport.geometry import IMAGE_SHAPE
 
-__all__ = ["AugmentConfig", "Transform", "sample_transform", "transform_pixel", "warp", "transform_matrix"]
+__all__ = ["AugmentConfig", "Transform", "sample_transform", "transform_pixel", "warp", "warp_array", "transform_matrix"]
 
 
 @dataclass(frozen=True)
@@ -136,36 +135,71 @@ def sample_transform(
     return Transform(np.eye(3), 0.0, (0.0, 0.0), [(int(p[0]), int(p[1])) for p in pixels], 0, identity=True)
 
 
-_GRIDS: dict[tuple[int, int], torch.Tensor] = {}
+_GRIDS: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
 
 
-def _base_grid(h: int, w: int) -> torch.Tensor:
+def _base_grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
     key = (h, w)
     if key not in _GRIDS:
-        ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")
-        _GRIDS[key] = torch.stack([xs, ys, torch.ones_like(xs)], dim=-1)  # [H, W, 3] (x, y, 1)
+        ys, xs = np.meshgrid(np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing="ij")
+        _GRIDS[key] = (xs, ys)
     return _GRIDS[key]
 
 
-def warp(image: torch.Tensor, matrix: np.ndarray, interpolation: str = "bilinear") -> torch.Tensor:
+def warp_array(image: np.ndarray, matrix: np.ndarray, interpolation: str = "bilinear") -> np.ndarray:
+    """numpy version of :func:`warp` for ``[C, H, W]`` or ``[N, C, H, W]`` arrays.
+
+    Single-threaded on purpose: it runs inside data-loading code next to a training process
+    that owns the CPU threads.
+    """
+    if interpolation not in ("bilinear", "nearest"):
+        raise ValueError(f"interpolation must be 'bilinear' or 'nearest', got {interpolation!r}")
+    lead = image.shape[:-2]
+    h, w = image.shape[-2:]
+    # a one-pixel zero frame: every source position outside the image reads from it
+    padded = np.zeros((int(np.prod(lead, dtype=np.int64)), h + 2, w + 2), dtype=np.float32)
+    padded[:, 1:-1, 1:-1] = image.reshape(-1, h, w)
+    flat = padded.reshape(padded.shape[0], -1)
+    inv = np.linalg.inv(matrix)
+    xs, ys = _base_grid(h, w)
+    sx = (inv[0, 0] * xs + inv[0, 1] * ys + inv[0, 2]).reshape(-1)
+    sy = (inv[1, 0] * xs + inv[1, 1] * ys + inv[1, 2]).reshape(-1)
+    wp = w + 2
+    if interpolation == "nearest":
+        ix = np.clip(np.floor(sx + 0.5), -1, w).astype(np.int64) + 1
+        iy = np.clip(np.floor(sy + 0.5), -1, h).astype(np.int64) + 1
+        out = np.take(flat, iy * wp + ix, axis=1)
+    else:
+        x0, y0 = np.floor(sx), np.floor(sy)
+        fx, fy = (sx - x0).astype(np.float32), (sy - y0).astype(np.float32)
+        # corners outside the frame read the zero border; their weight then does not matter
+        xa = np.clip(x0, -1, w).astype(np.int64) + 1
+        xb = np.clip(x0 + 1, -1, w).astype(np.int64) + 1
+        ya = np.clip(y0, -1, h).astype(np.int64) * wp + wp
+        yb = np.clip(y0 + 1, -1, h).astype(np.int64) * wp + wp
+        gx = 1.0 - fx
+        out = np.take(flat, ya + xa, axis=1) * (gx * (1.0 - fy))
+        out += np.take(flat, ya + xb, axis=1) * (fx * (1.0 - fy))
+        out += np.take(flat, yb + xa, axis=1) * (gx * fy)
+        out += np.take(flat, yb + xb, axis=1) * (fx * fy)
+    out = out.reshape(*lead, h, w)
+    if not np.issubdtype(image.dtype, np.floating):
+        return np.clip(np.rint(out), 0, np.iinfo(image.dtype).max).astype(image.dtype)
+    return out.astype(image.dtype, copy=False)
+
+
+def warp(image, matrix: np.ndarray, interpolation: str = "bilinear"):
     """Warp ``[C, H, W]`` or ``[N, C, H, W]`` so that input pixel p lands on ``matrix @ p``.
 
     Output pixel q samples the input at ``matrix^-1 @ q`` (pixel centres at integer
-    coordinates), with zeros outside the input. Returns a new tensor of the input's dtype.
+    coordinates, bilinear or nearest), with zeros outside the input, like
+    ``cv2.warpAffine(..., BORDER_CONSTANT)``. Takes and returns a numpy array or a (CPU) torch
+    tensor of the input's dtype.
     """
+    if isinstance(image, torch.Tensor):
+        if np.allclose(matrix, np.eye(3)):
+            return image.clone()
+        return torch.from_numpy(warp_array(image.detach().cpu().numpy(), matrix, interpolation))
     if np.allclose(matrix, np.eye(3)):
-        return image.clone()
-    squeeze = image.dim() == 3
-    x = image[None] if squeeze else image
-    n, c, h, w = x.shape
-    inv = torch.from_numpy(np.linalg.inv(matrix)[:2])  # [2, 3]
-    src = _base_grid(h, w) @ inv.T  # [H, W, 2] source (x, y)
-    grid = torch.empty_like(src)
-    grid[..., 0] = src[..., 0] * (2.0 / (w - 1)) - 1.0
-    grid[..., 1] = src[..., 1] * (2.0 / (h - 1)) - 1.0
-    grid = grid.to(torch.float32)[None].expand(n, h, w, 2)
-    dtype = x.dtype
-    xf = x if x.is_floating_point() else x.float()
-    out = F.grid_sample(xf, grid, mode=interpolation, padding_mode="zeros", align_corners=True)
-    out = out.to(dtype) if dtype.is_floating_point else out.round().clamp(0, 255).to(dtype)
-    return out[0] if squeeze else out
+        return np.array(image, copy=True)
+    return warp_array(np.asarray(image), matrix, interpolation)

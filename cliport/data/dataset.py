@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from cliport.data.augment import AugmentConfig, sample_transform, warp
+from cliport.data.augment import AugmentConfig, sample_transform, warp_array
 from cliport.data.cache import EpisodeCache
 from cliport.data.episode import Episode, EpisodeError, read_episode
 from cliport.data.manifest import load_manifest
@@ -36,10 +36,12 @@ TASK_COMPLETED = "task completed."
 GOALS = ("language", "image", "none")
 
 
-def _image_tensor(ep: Episode, t: int) -> torch.Tensor:
-    color = torch.from_numpy(ep.color[t]).permute(2, 0, 1).to(torch.float32)
-    height = torch.from_numpy(ep.height_m(t))[None].expand(3, -1, -1)
-    return torch.cat([color, height], dim=0).contiguous()
+def _image_array(ep: Episode, t: int) -> np.ndarray:
+    """[6, H, W] float32 (numpy: single-threaded next to a training process)."""
+    out = np.empty((6, *IMAGE_SHAPE), dtype=np.float32)
+    out[:3] = ep.color[t].transpose(2, 0, 1)
+    out[3:] = ep.height_m(t)[None]
+    return out
 
 
 def _clamp_pixel(p) -> tuple[int, int]:
@@ -58,13 +60,13 @@ def sample_from_episode(
     """The training sample of action step ``t`` of ``ep`` (see the module docstring)."""
     if not 0 <= t < ep.n_actions:
         raise IndexError(f"{ep.path}: step {t} has no action (episode has {ep.n_actions} actions)")
-    image = _image_tensor(ep, t)
+    image = _image_array(ep, t)
     pick, place = ep.pick_pix[t], ep.place_pix[t]
     pick_theta = 0.0
     place_theta = float(ep.place_theta[t]) - float(ep.pick_theta[t])
     goal_image = None
     if goal == "image":
-        goal_image = _image_tensor(ep, t + 1 if seq else ep.n_steps - 1)
+        goal_image = _image_array(ep, t + 1 if seq else ep.n_steps - 1)
     if augment.enabled:
         if rng is None:
             raise ValueError("augmentation needs a numpy Generator (rng)")
@@ -72,12 +74,12 @@ def sample_from_episode(
         pick, place = tf.pixels
         if not tf.identity:
             if goal_image is not None:
-                both = warp(torch.stack([image, goal_image]), tf.matrix, augment.interpolation)
+                both = warp_array(np.stack([image, goal_image]), tf.matrix, augment.interpolation)
                 image, goal_image = both[0], both[1]
             else:
-                image = warp(image, tf.matrix, augment.interpolation)
+                image = warp_array(image, tf.matrix, augment.interpolation)
     sample: dict[str, Any] = {
-        "image": image,
+        "image": torch.from_numpy(image),
         "pick": torch.tensor(_clamp_pixel(pick), dtype=torch.long),
         "pick_theta": torch.tensor(pick_theta, dtype=torch.float32),
         "place": torch.tensor(_clamp_pixel(place), dtype=torch.long),
@@ -90,7 +92,7 @@ def sample_from_episode(
             text = TASK_COMPLETED
         sample["goal"] = text
     elif goal == "image":
-        sample["goal"] = goal_image
+        sample["goal"] = torch.from_numpy(goal_image)
     return sample
 
 
@@ -102,7 +104,8 @@ def collate_batch(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
     for key in samples[0]:
         vals = [s[key] for s in samples]
         if isinstance(vals[0], torch.Tensor):
-            out[key] = torch.stack(vals)
+            # numpy stacks single-threaded: the trainer owns the torch threads
+            out[key] = torch.from_numpy(np.stack([v.numpy() for v in vals]))
         elif isinstance(vals[0], str):
             out[key] = list(vals)
         else:

@@ -317,11 +317,35 @@ def _read_failures(path: Path) -> dict[int, dict]:
     return out
 
 
+def _lock_folder(path: Path):
+    """Hold an exclusive lock on ``path/.lock`` for the life of the returned file object; the
+    operating system releases it when the process ends, so a killed run never blocks a resume."""
+    f = open(path / ".lock", "a+b")
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - no advisory locks on this platform
+        return f
+    try:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.close()
+        raise GenerationError(f"{path}: another demo generation is writing to this folder") from None
+    return f
+
+
 class _Folder:
     def __init__(self, path: Path, task: str, split: str):
         self.path, self.task, self.split = path, task, split
         self.episodes_dir = path / "episodes"
         self.episodes_dir.mkdir(parents=True, exist_ok=True)
+        self._lock = _lock_folder(path)
+        try:
+            self._scan(path, task, split)
+        except BaseException:
+            self._lock.close()
+            raise
+
+    def _scan(self, path: Path, task: str, split: str) -> None:
         for tmp in list(path.glob(".*.tmp")) + list(self.episodes_dir.glob(".*.tmp")):
             tmp.unlink()  # leftovers of a killed write
         self.successes: dict[int, dict] = {}
@@ -351,6 +375,9 @@ class _Folder:
             if seed in self.successes:
                 del self.failures[seed]
         self._rewrite_failures()
+
+    def close(self) -> None:
+        self._lock.close()
 
     def _rewrite_failures(self) -> None:
         lines = "".join(json.dumps(self.failures[s]) + "\n" for s in sorted(self.failures))
@@ -500,138 +527,141 @@ def generate(
     max_total = max_failures if max_failures is not None else max(100, 2 * n)
     path = dataset_dir(out, task, split)
     folder = _Folder(path, task, split)
-    desc = _check_manifest(folder, cameras, env_options, n)
-    for s in folder.successes.values():
-        if desc.get("renderer") is None and s.get("renderer") is not None:
-            desc["renderer"] = s["renderer"]
-    before = set(folder.successes)
-
-    chosen, next_k, error = _scan_prefix(folder, n, max_consecutive_failures, max_total)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=n, initial=len(chosen), desc=f"{task}-{split}", unit="ep", dynamic_ncols=True)
-
-    def update_bar():
-        if bar is not None:
-            bar.n = len(chosen)
-            bar.set_postfix(failures=len(folder.failures), refresh=False)
-            bar.refresh()
-
-    def record(res: dict) -> None:
-        got = res.get("renderer")
-        if got is not None and desc.get("renderer") is not None and got != desc["renderer"]:
-            raise GenerationError(
-                f"{path}: seed {res['seed']} was rendered with {got!r} but the dataset uses {desc['renderer']!r}; "
-                "renderers must not be mixed within a dataset (pass the same renderer option, or use another --out)"
-            )
-        if res["success"]:
-            folder.successes[res["seed"]] = res
-            for key in ("renderer", "camera_config"):
-                if desc.get(key) is None and res.get(key) is not None:
-                    desc[key] = res[key]
-        else:
-            folder.add_failure(res)
-
-    sys_path = list(sys.path)
-    pending_seeds: list[int] = []
-
-    def next_seeds(limit: int) -> list[int]:
-        """Up to ``limit`` undecided, not in-flight seeds from the first undecided index on."""
-        seeds, k = [], max(next_k, 0)
-        while len(seeds) < limit:
-            try:
-                s = split_seed(split, k)
-            except GenerationError:
-                break
-            if not folder.decided(s) and s not in pending_seeds:
-                seeds.append(s)
-            k += 1
-        return seeds
-
-    attempted: list[int] = []
     try:
-        if error is None and next_k != -1:
-            if workers == 1:
-                _worker_init(task, split, env_factory, env_options, [], own_process=False)
-                try:
-                    while error is None and next_k != -1:
-                        (seed,) = next_seeds(1) or (None,)
-                        if seed is None:
-                            break
-                        record(_attempt(seed, str(path), cameras, max_actions))
-                        attempted.append(seed)
-                        chosen, next_k, error = _scan_prefix(folder, n, max_consecutive_failures, max_total)
-                        _write_manifest(folder, chosen, n, False, cameras, env_options, desc)
-                        update_bar()
-                finally:
-                    env = _WORKER.get("env")
-                    if env is not None and hasattr(env, "close"):
-                        env.close()
-                    _WORKER.clear()
+        desc = _check_manifest(folder, cameras, env_options, n)
+        for s in folder.successes.values():
+            if desc.get("renderer") is None and s.get("renderer") is not None:
+                desc["renderer"] = s["renderer"]
+        before = set(folder.successes)
+
+        chosen, next_k, error = _scan_prefix(folder, n, max_consecutive_failures, max_total)
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=n, initial=len(chosen), desc=f"{task}-{split}", unit="ep", dynamic_ncols=True)
+
+        def update_bar():
+            if bar is not None:
+                bar.n = len(chosen)
+                bar.set_postfix(failures=len(folder.failures), refresh=False)
+                bar.refresh()
+
+        def record(res: dict) -> None:
+            got = res.get("renderer")
+            if got is not None and desc.get("renderer") is not None and got != desc["renderer"]:
+                raise GenerationError(
+                    f"{path}: seed {res['seed']} was rendered with {got!r} but the dataset uses {desc['renderer']!r}; "
+                    "renderers must not be mixed within a dataset (pass the same renderer option, or use another --out)"
+                )
+            if res["success"]:
+                folder.successes[res["seed"]] = res
+                for key in ("renderer", "camera_config"):
+                    if desc.get(key) is None and res.get(key) is not None:
+                        desc[key] = res[key]
             else:
-                ctx = multiprocessing.get_context("spawn")
-                with cf.ProcessPoolExecutor(
-                    max_workers=workers,
-                    mp_context=ctx,
-                    initializer=_worker_init,
-                    initargs=(task, split, env_factory, env_options, sys_path),
-                ) as pool:
-                    futures: dict[cf.Future, int] = {}
+                folder.add_failure(res)
+
+        sys_path = list(sys.path)
+        pending_seeds: list[int] = []
+
+        def next_seeds(limit: int) -> list[int]:
+            """Up to ``limit`` undecided, not in-flight seeds from the first undecided index on."""
+            seeds, k = [], max(next_k, 0)
+            while len(seeds) < limit:
+                try:
+                    s = split_seed(split, k)
+                except GenerationError:
+                    break
+                if not folder.decided(s) and s not in pending_seeds:
+                    seeds.append(s)
+                k += 1
+            return seeds
+
+        attempted: list[int] = []
+        try:
+            if error is None and next_k != -1:
+                if workers == 1:
+                    _worker_init(task, split, env_factory, env_options, [], own_process=False)
                     try:
-                        while True:
-                            if error is None and next_k != -1:
-                                for s in next_seeds(workers - len(futures)):
-                                    futures[pool.submit(_attempt, s, str(path), cameras, max_actions)] = s
-                                    pending_seeds.append(s)
-                            if not futures:
+                        while error is None and next_k != -1:
+                            (seed,) = next_seeds(1) or (None,)
+                            if seed is None:
                                 break
-                            done, _ = cf.wait(futures, return_when=cf.FIRST_COMPLETED)
-                            for fut in done:
-                                s = futures.pop(fut)
-                                pending_seeds.remove(s)
-                                record(fut.result())
-                                attempted.append(s)
+                            record(_attempt(seed, str(path), cameras, max_actions))
+                            attempted.append(seed)
                             chosen, next_k, error = _scan_prefix(folder, n, max_consecutive_failures, max_total)
                             _write_manifest(folder, chosen, n, False, cameras, env_options, desc)
                             update_bar()
-                            if error is not None or next_k == -1:
-                                # stop scheduling; let in-flight attempts finish (they are cheap to keep)
-                                for fut in list(futures):
-                                    if fut.cancel():
-                                        pending_seeds.remove(futures.pop(fut))
-                    except BaseException:
-                        for fut in futures:
-                            fut.cancel()
-                        raise
-    finally:
-        if bar is not None:
-            bar.close()
+                    finally:
+                        env = _WORKER.get("env")
+                        if env is not None and hasattr(env, "close"):
+                            env.close()
+                        _WORKER.clear()
+                else:
+                    ctx = multiprocessing.get_context("spawn")
+                    with cf.ProcessPoolExecutor(
+                        max_workers=workers,
+                        mp_context=ctx,
+                        initializer=_worker_init,
+                        initargs=(task, split, env_factory, env_options, sys_path),
+                    ) as pool:
+                        futures: dict[cf.Future, int] = {}
+                        try:
+                            while True:
+                                if error is None and next_k != -1:
+                                    for s in next_seeds(workers - len(futures)):
+                                        futures[pool.submit(_attempt, s, str(path), cameras, max_actions)] = s
+                                        pending_seeds.append(s)
+                                if not futures:
+                                    break
+                                done, _ = cf.wait(futures, return_when=cf.FIRST_COMPLETED)
+                                for fut in done:
+                                    s = futures.pop(fut)
+                                    pending_seeds.remove(s)
+                                    record(fut.result())
+                                    attempted.append(s)
+                                chosen, next_k, error = _scan_prefix(folder, n, max_consecutive_failures, max_total)
+                                _write_manifest(folder, chosen, n, False, cameras, env_options, desc)
+                                update_bar()
+                                if error is not None or next_k == -1:
+                                    # stop scheduling; let in-flight attempts finish (they are cheap to keep)
+                                    for fut in list(futures):
+                                        if fut.cancel():
+                                            pending_seeds.remove(futures.pop(fut))
+                        except BaseException:
+                            for fut in futures:
+                                fut.cancel()
+                            raise
+        finally:
+            if bar is not None:
+                bar.close()
 
-    chosen, next_k, error = _scan_prefix(folder, n, max_consecutive_failures, max_total)
-    complete = next_k == -1
-    if complete:
-        keep = set(chosen)
-        for seed in sorted(set(folder.successes) - keep):
-            if seed > chosen[-1]:
-                (path / folder.successes[seed]["file"]).unlink(missing_ok=True)
-                del folder.successes[seed]
-            else:  # pragma: no cover - a success below the n-th that is not chosen cannot happen
-                raise GenerationError(f"{path}: internal inconsistency at seed {seed}")
-    _write_manifest(folder, chosen, n, complete, cameras, env_options, desc)
-    if error is not None:
-        raise GenerationError(error)
-    if not complete:  # pragma: no cover - only reachable if seeds ran out without an error
-        raise GenerationError(f"{path}: generation stopped with {len(chosen)} of {n} episodes")
-    return GenerationReport(
-        path=path,
-        task=task,
-        split=split,
-        n_episodes=len(chosen),
-        n_new=sum(1 for s in chosen if s not in before),
-        n_failures=len(folder.failures),
-        n_attempts=len(attempted),
-        seeds=list(chosen),
-        attempted=attempted,
-    )
+        chosen, next_k, error = _scan_prefix(folder, n, max_consecutive_failures, max_total)
+        complete = next_k == -1
+        if complete:
+            keep = set(chosen)
+            for seed in sorted(set(folder.successes) - keep):
+                if seed > chosen[-1]:
+                    (path / folder.successes[seed]["file"]).unlink(missing_ok=True)
+                    del folder.successes[seed]
+                else:  # pragma: no cover - a success below the n-th that is not chosen cannot happen
+                    raise GenerationError(f"{path}: internal inconsistency at seed {seed}")
+        _write_manifest(folder, chosen, n, complete, cameras, env_options, desc)
+        if error is not None:
+            raise GenerationError(error)
+        if not complete:  # pragma: no cover - only reachable if seeds ran out without an error
+            raise GenerationError(f"{path}: generation stopped with {len(chosen)} of {n} episodes")
+        return GenerationReport(
+            path=path,
+            task=task,
+            split=split,
+            n_episodes=len(chosen),
+            n_new=sum(1 for s in chosen if s not in before),
+            n_failures=len(folder.failures),
+            n_attempts=len(attempted),
+            seeds=list(chosen),
+            attempted=attempted,
+        )
+    finally:
+        folder.close()
