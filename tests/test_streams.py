@@ -495,3 +495,18 @@ def test_two_stream_with_real_clip_encoders():
     y.mean().backward()
     assert fcn.semantic.conv1[0].weight.grad is not None
     assert all(p.grad is None for p in fcn.semantic.vision.parameters())
+
+
+def test_two_stream_channels_last_and_bf16_autocast():
+    fcn = build_fcn(two_stream_spec(), "fcn", in_channels=6, out_channels=3, output_fusion={"type": "conv"}).eval()
+    x = raw_input(2, 32, 32)
+    with torch.no_grad():
+        ref = fcn(x, ["stack the blocks"])
+        fcn = fcn.to(memory_format=torch.channels_last)
+        x_cl = x.contiguous(memory_format=torch.channels_last)
+        torch.testing.assert_close(fcn(x_cl, ["stack the blocks"]), ref, atol=1e-5, rtol=1e-4)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            low = fcn(x_cl, ["stack the blocks"])
+    assert low.shape == ref.shape
+    scale = ref.abs().max()
+    assert (low.float() - ref).abs().max() <= 0.05 * scale + 1e-3
