@@ -38,6 +38,7 @@ __all__ = [
     "resolve",
     "verify",
     "save_checkpoint",
+    "latest_for_resume",
     "load_training_state",
     "optimizer_to_files",
     "optimizer_from_files",
@@ -229,15 +230,17 @@ def verify(folder: str | os.PathLike) -> dict:
 
 
 def save_checkpoint(run_dir: str | os.PathLike, step: int, policy, optimizer: torch.optim.Optimizer,
-                    state: dict) -> Path:
+                    state: dict, kind: str = "checkpoints") -> Path:
     """Write a complete checkpoint for ``step`` and point ``last`` at it. Returns the folder.
 
-    ``state`` is JSON data (RNG states, arguments); ``step`` is added to it.
+    ``state`` is JSON data (RNG states, arguments); ``step`` is added to it. ``kind`` is the
+    folder under ``run_dir``: ``checkpoints`` (kept, evaluated) or ``resume`` (a rolling
+    checkpoint only for resuming; older ones are removed once the new one is complete).
     """
     import cliport  # the policy library: cliport.save(policy, folder)
     from safetensors.torch import save_file
 
-    ckdir = Path(run_dir) / "checkpoints"
+    ckdir = Path(run_dir) / kind
     ckdir.mkdir(parents=True, exist_ok=True)
     final = ckdir / step_dirname(step)
     tmp = ckdir / f".tmp-{step_dirname(step)}-{os.getpid()}"
@@ -268,7 +271,27 @@ def save_checkpoint(run_dir: str | os.PathLike, step: int, policy, optimizer: to
         os.replace(tmp, final)
     _fsync_dir(ckdir)
     atomic_write_bytes(ckdir / "last", (final.name + "\n").encode())
+    if kind == "resume":
+        for child in ckdir.iterdir():
+            if child.is_dir() and STEP_RE.match(child.name) and child.name != final.name:
+                shutil.rmtree(child, ignore_errors=True)
     return final
+
+
+def latest_for_resume(run_dir: str | os.PathLike) -> tuple[int, Path] | None:
+    """The newest complete checkpoint to resume from: the newer of ``checkpoints/last`` and the
+    rolling ``resume/`` checkpoint; None when the run has neither."""
+    run_dir = Path(run_dir)
+    found = []
+    if list_checkpoints(run_dir):
+        found.extend(resolve(run_dir, "last"))
+    rdir = run_dir / "resume"
+    if rdir.is_dir():
+        for child in rdir.iterdir():
+            m = STEP_RE.match(child.name)
+            if m and child.is_dir():
+                found.append((int(m.group(1)), child))
+    return max(found, key=lambda x: x[0]) if found else None
 
 
 def load_training_state(folder: str | os.PathLike) -> dict:

@@ -102,10 +102,12 @@ def run_episode(policy, env, seed: int, goal_kind: str, goal_obs=None) -> Episod
         done = bool(terminated or truncated)
     success = bool(info.get("success", total >= 0.99))
     if not success:
-        if not done:
+        if steps >= max_steps and not terminated:
             reasons.append(f"step limit reached ({max_steps} actions)")
         elif truncated and not terminated:
             reasons.append("episode truncated by the environment")
+        else:
+            reasons.append(f"episode ended without success (score {100.0 * total:.1f})")
     return EpisodeResult(seed=int(seed), score=100.0 * total, steps=steps, max_steps=max_steps,
                          success=success, failure_reasons=reasons, instruction=instruction)
 
@@ -140,7 +142,7 @@ def _episodes_worker(args) -> list[dict]:
 
 
 def _run_seeds(folder: Path, task: str, split: str, seeds: Sequence[int], data_dir, device,
-               policy=None) -> list[EpisodeResult]:
+               policy=None, bar=None) -> list[EpisodeResult]:
     from cliport import envs
 
     if policy is None:
@@ -151,6 +153,8 @@ def _run_seeds(folder: Path, task: str, split: str, seeds: Sequence[int], data_d
         for seed in seeds:
             goal_obs = goal_image(data_dir, task, split, seed) if policy.goal_kind == "image" else None
             out.append(run_episode(policy, env, seed, policy.goal_kind, goal_obs))
+            if bar is not None:
+                bar.update(1)
         return out
     finally:
         env.close()
@@ -287,20 +291,7 @@ def _score(folder: Path, task: str, split: str, seeds: list[int], data_dir: Path
            workers: int, bar) -> list[EpisodeResult]:
     workers = max(1, min(int(workers or 1), len(seeds)))
     if workers == 1:
-        from cliport import envs
-
-        policy = _load_policy(folder, device)
-        env = envs.make(task, mode=split)
-        results = []
-        try:
-            for seed in seeds:
-                goal_obs = goal_image(data_dir, task, split, seed) if policy.goal_kind == "image" else None
-                results.append(run_episode(policy, env, seed, policy.goal_kind, goal_obs))
-                if bar is not None:
-                    bar.update(1)
-        finally:
-            env.close()
-        return results
+        return _run_seeds(folder, task, split, seeds, data_dir, device, bar=bar)
     import multiprocessing as mp
 
     _load_policy(folder, device)  # fail here, with the file named, rather than in every worker

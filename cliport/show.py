@@ -167,6 +167,8 @@ def show(run: str | Path, task: str, seed: int, out: str | Path | None = None, v
     run = Path(run)
     if out is None and video is None:
         raise ValueError("nothing to draw: give --out FILE.png and/or --video FILE.mp4|.gif")
+    if video is not None and Path(video).suffix.lower() not in (".mp4", ".gif"):
+        raise ValueError(f"{video}: the video must end in .mp4 or .gif")
     if checkpoint == "best":
         checkpoint = best_checkpoint(run, task)
     (step, folder), = ckpt.resolve(run, checkpoint)

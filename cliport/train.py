@@ -122,12 +122,12 @@ def _allreduce_mean(values: torch.Tensor, world: int) -> torch.Tensor:
 # ----------------------------------------------------------------------------- data
 
 
-def open_training_data(task: str, n_demos: int, data_dir: str | os.PathLike, seed: int,
-                       batch_workers: int = 0):
-    """The training sampler of ``cliport.data`` for ``task`` (a task or a multi-task group)."""
+def open_training_data(task: str, n_demos: int, data_dir: str | os.PathLike, seed: int, goal: str):
+    """The training sampler of ``cliport.data`` for ``task`` (a task or a multi-task group),
+    with the goal kind the policy is conditioned on (``language``, ``image`` or ``none``)."""
     from cliport import data
 
-    return data.TrainSampler(task, n_demos=n_demos, root=data_dir, seed=seed)
+    return data.TrainSampler(task, n_demos=n_demos, root=data_dir, seed=seed, goal=goal)
 
 
 class _Batches:
@@ -273,12 +273,14 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
           data_dir: str | os.PathLike | None = None, seed: int = 0,
           save_steps: Sequence[int] | None = None, amp: str | None = None, workers: int = 0,
           device: str | None = None, progress: bool = True, log_every: int = 1,
-          sampler=None, stop_after: int | None = None) -> TrainResult:
+          resume_every: int | None = 1000, sampler=None, stop_after: int | None = None) -> TrainResult:
     """Train ``preset`` on ``task`` with ``demos`` demonstrations for ``steps`` iterations.
 
     ``batch_size`` is per process; with ``torchrun`` the global batch is ``world * batch_size``.
     The run resumes from ``out/checkpoints/last`` if present. ``sampler`` replaces the
     ``cliport.data`` sampler (an object with ``batch(seed_words) -> batch dict``).
+    ``resume_every`` writes a rolling resume checkpoint (``RUN/resume/``, not evaluated) every
+    that many steps, so an interrupted run loses at most that much work (None: off).
     ``stop_after`` stops (after checkpointing) at that step, to simulate an interruption.
     """
     import cliport
@@ -305,8 +307,9 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
     # Model and optimizer, then resume.
     resume_step = 0
     existing = ckpt.list_checkpoints(run_dir)
-    if existing:
-        (resume_step, folder), = ckpt.resolve(run_dir, "last")
+    latest = ckpt.latest_for_resume(run_dir)
+    if latest is not None:
+        resume_step, folder = latest
         loaded = ckpt.load_training_state(folder)
         policy = cliport.load(folder)
         state = loaded["state"]
@@ -343,7 +346,7 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
         return result
 
     if sampler is None:
-        sampler = open_training_data(task, demos, data_dir, seed)
+        sampler = open_training_data(task, demos, data_dir, seed, getattr(policy, "goal_kind", "language"))
     batches = _Batches(sampler, seed, global_batch, dist_info, workers)
     logger = _Logger(run_dir, resume_step, enabled=dist_info.main)
     last_step = steps if stop_after is None else min(steps, stop_after)
@@ -377,10 +380,11 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(pick=f"{record['pick']:.3f}", place=f"{record['place']:.3f}")
-            if step in checkpoint_steps or step == last_step:
-                if step in checkpoint_steps or stop_after is not None:
-                    _save(run_dir, step, policy, optimizer, scaler, dev, dist_info, amp)
-                    result.checkpoints.append(step)
+            if step in checkpoint_steps:
+                _save(run_dir, step, policy, optimizer, scaler, dev, dist_info, amp)
+                result.checkpoints.append(step)
+            elif (resume_every and step % resume_every == 0) or (stop_after is not None and step == last_step):
+                _save(run_dir, step, policy, optimizer, scaler, dev, dist_info, amp, kind="resume")
     finally:
         if bar is not None:
             bar.close()
@@ -393,7 +397,7 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
     return result
 
 
-def _save(run_dir, step, policy, optimizer, scaler, dev, dist_info, amp):
+def _save(run_dir, step, policy, optimizer, scaler, dev, dist_info, amp, kind="checkpoints"):
     if dist_info.enabled:
         import torch.distributed as dist
 
@@ -404,7 +408,7 @@ def _save(run_dir, step, policy, optimizer, scaler, dev, dist_info, amp):
                "sampler": {"kind": "stateless", "rule": "numpy.random.default_rng([seed, step, index])",
                            "next_step": step + 1}}
         state = {"rng": rng, "grad_scaler": scaler.state_dict() if amp == "fp16" else None}
-        ckpt.save_checkpoint(run_dir, step, policy, optimizer, state)
+        ckpt.save_checkpoint(run_dir, step, policy, optimizer, state, kind=kind)
     if dist_info.enabled:
         import torch.distributed as dist
 
@@ -437,6 +441,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="checkpoint steps (default: the paper's, truncated to --steps)")
     p.add_argument("--amp", choices=["bf16", "fp16", "none"], default=None)
     p.add_argument("--workers", type=int, default=0, help="data-loading worker processes")
+    p.add_argument("--resume-every", type=int, default=1000,
+                   help="steps between rolling resume checkpoints (0: off)")
     p.add_argument("--device", default=None)
     p.add_argument("--log-every", type=int, default=1)
     p.add_argument("--no-progress", action="store_true")
@@ -449,7 +455,7 @@ def main(argv: list[str] | None = None) -> int:
                 overrides=_parse_sets(args.sets) or None, data_dir=args.data, seed=args.seed,
                 save_steps=args.save_steps, amp=None if args.amp == "none" else args.amp,
                 workers=args.workers, device=args.device, progress=not args.no_progress,
-                log_every=args.log_every)
+                log_every=args.log_every, resume_every=args.resume_every or None)
     if int(os.environ.get("RANK", "0")) == 0:
         if res.resumed_from >= res.steps:
             print(f"{res.run_dir}: already trained for {res.steps} steps")

@@ -1,0 +1,251 @@
+"""Training end to end on CPU at tiny scale: real presets, real simulator, real demos.
+
+The helpers at the top (``e2e_data``, ``e2e_run``) are shared with test_eval, test_show and
+test_ablate: they build one small dataset and one trained run per test session under pytest's
+base temporary folder, reusing them when they already exist (demo generation and training both
+resume).
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cliport import checkpoint as ckpt
+from cliport import train as tr
+
+TASK = "put-block-in-bowl-seen-colors"
+#: The cheapest real policy: the Transporter preset with 4 place rotations.
+TINY_TRANSPORTER = ["place.n_rotations=4"]
+#: CLIPort with random-init encoders (nothing to download) and 4 place rotations.
+TINY_CLIPORT = ["streams.semantic.vision.weights=null", "streams.semantic.text.weights=null",
+                "place.n_rotations=4"]
+N_EPISODES = {"train": 2, "val": 2, "test": 2}
+
+
+def e2e_data(base: Path) -> Path:
+    """A data root with 2 train, 2 val and 2 test episodes of TASK (generated once)."""
+    from cliport import data
+
+    root = Path(base) / "cliport-e2e-data"
+    for split, n in N_EPISODES.items():
+        data.generate(TASK, split, n, root, progress=False)
+    return root
+
+
+def e2e_run(base: Path) -> Path:
+    """A transporter run trained 2 steps with checkpoints at steps 1 and 2 (trained once)."""
+    root = e2e_data(base)
+    run = Path(base) / "cliport-e2e-run"
+    tr.train("transporter", TASK, 2, 2, run, overrides=TINY_TRANSPORTER, data_dir=root, seed=0,
+             save_steps=[1, 2], progress=False)
+    return run
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory):
+    return e2e_data(tmp_path_factory.getbasetemp())
+
+
+def _weights(folder: Path) -> dict[str, torch.Tensor]:
+    from safetensors.torch import load_file
+
+    return load_file(str(folder / "weights.safetensors"))
+
+
+# ----------------------------------------------------------------------------- fast units
+
+
+def test_save_steps_are_the_papers_truncated_plus_the_last():
+    assert tr.save_steps_for(2500) == [1000, 2000, 2500]
+    assert tr.save_steps_for(201000)[-3:] == [160000, 200000, 201000]
+    assert tr.save_steps_for(7000) == [1000, 2000, 3000, 4000, 5000, 7000]
+    assert tr.save_steps_for(10, [3, 5, 50]) == [3, 5, 10]
+    assert tr.save_steps_for(5, []) == [5]
+
+
+def test_ranks_split_the_global_batch_of_one_process():
+    one = tr.sample_seeds(7, 3, 4)
+    two = tr.sample_seeds(7, 3, 4, rank=0, world=2) + tr.sample_seeds(7, 3, 4, rank=1, world=2)
+    assert one == two
+    assert len({tuple(s) for s in one}) == 4
+    assert tr.sample_seeds(7, 4, 4) != one  # every step draws fresh samples
+
+
+def test_optimizer_state_round_trips_through_safetensors_and_json():
+    model = torch.nn.Linear(3, 2)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+    model(torch.ones(1, 3)).sum().backward()
+    opt.step()
+    tensors, meta = tr.ckpt.optimizer_to_files(opt)
+    json.dumps(meta)  # plain JSON
+    restored = ckpt.optimizer_from_files(json.loads(json.dumps(meta)), tensors, "x")
+    opt2 = torch.optim.Adam(torch.nn.Linear(3, 2).parameters(), lr=1e-4)
+    opt2.load_state_dict(restored)
+    for a, b in zip(opt.state.values(), opt2.state.values()):
+        assert torch.equal(a["exp_avg"], b["exp_avg"]) and torch.equal(a["exp_avg_sq"], b["exp_avg_sq"])
+
+
+def test_bad_arguments_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="steps"):
+        tr.train("transporter", TASK, 1, 0, tmp_path / "r", data_dir=tmp_path)
+    with pytest.raises(SystemExit):
+        tr.main(["--preset", "transporter", "--task", TASK, "--demos", "1", "--steps", "1",
+                 "--out", str(tmp_path / "r"), "--amp", "fp8"])
+
+
+# ----------------------------------------------------------------------------- end to end
+
+
+@pytest.mark.slow
+def test_resume_continues_exactly(tmp_path, data_root):
+    """Losses and weights after resuming equal those of an uninterrupted run."""
+    kw = dict(overrides=TINY_TRANSPORTER, data_dir=data_root, seed=3, save_steps=[2], progress=False)
+    full = tr.train("transporter", TASK, 2, 3, tmp_path / "full", **kw)
+    # Interrupted after step 1: only the rolling resume checkpoint exists (never evaluated).
+    first = tr.train("transporter", TASK, 2, 3, tmp_path / "cut", stop_after=1, **kw)
+    assert ckpt.list_checkpoints(tmp_path / "cut") == []
+    assert (tmp_path / "cut" / "resume" / "step-0000001" / "manifest.json").is_file()
+    second = tr.train("transporter", TASK, 2, 3, tmp_path / "cut", **kw)
+    assert second.resumed_from == 1
+    assert [s for s, _ in ckpt.list_checkpoints(tmp_path / "cut")] == [2, 3]
+    assert [r["step"] for r in first.losses + second.losses] == [1, 2, 3]
+    assert [r["total"] for r in first.losses + second.losses] == [r["total"] for r in full.losses]
+    assert all(np.isfinite(r["total"]) and r["total"] > 0 for r in full.losses)
+    a = _weights(tmp_path / "full" / "checkpoints" / "step-0000003")
+    b = _weights(tmp_path / "cut" / "checkpoints" / "step-0000003")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+    # What a checkpoint holds, and where `last` points.
+    folder = tmp_path / "cut" / "checkpoints" / "step-0000003"
+    names = {p.name for p in folder.iterdir()}
+    assert {"weights.safetensors", "spec.json", "optimizer.safetensors", "optimizer.json",
+            "state.json", "manifest.json"} <= names
+    assert (tmp_path / "cut" / "checkpoints" / "last").read_text().strip() == "step-0000003"
+    state = json.loads((folder / "state.json").read_text())
+    assert state["step"] == 3 and state["rng"]["torch"]
+    spec = json.loads((folder / "spec.json").read_text())["spec"]
+    assert spec["place"]["n_rotations"] == 4
+    # metrics.jsonl has each step once, TensorBoard wrote event files.
+    lines = [json.loads(l) for l in (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()]
+    assert [l["step"] for l in lines] == [1, 2, 3]
+    assert [l["total"] for l in lines] == [r["total"] for r in full.losses]
+    assert list((tmp_path / "cut" / "tensorboard").glob("events.out.tfevents.*"))
+    # A finished run is not trained again.
+    again = tr.train("transporter", TASK, 2, 3, tmp_path / "cut", **kw)
+    assert again.losses == [] and again.resumed_from == 3
+
+
+@pytest.mark.slow
+def test_a_run_folder_refuses_other_settings(tmp_path, data_root):
+    run = tmp_path / "r"
+    tr.train("transporter", TASK, 1, 1, run, overrides=TINY_TRANSPORTER, data_dir=data_root, progress=False)
+    with pytest.raises(ValueError, match="run.json.*seed"):
+        tr.train("transporter", TASK, 1, 2, run, overrides=TINY_TRANSPORTER, data_dir=data_root, seed=5,
+                 progress=False)
+
+
+@pytest.mark.slow
+def test_corrupted_checkpoint_names_the_file(tmp_path, tmp_path_factory):
+    run = e2e_run(tmp_path_factory.getbasetemp())
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    folder = copy / "checkpoints" / "step-0000002"
+    ckpt.verify(folder)
+    weights = folder / "weights.safetensors"
+    original = weights.read_bytes()
+    raw = bytearray(original)
+    raw[len(raw) // 2] ^= 0xFF
+    weights.write_bytes(bytes(raw))
+    with pytest.raises(ckpt.CheckpointError, match="weights.safetensors"):
+        ckpt.verify(folder)
+    with pytest.raises(ckpt.CheckpointError, match="weights.safetensors"):
+        tr.train("transporter", TASK, 2, 3, copy, overrides=TINY_TRANSPORTER, save_steps=[1, 2], progress=False)
+    # A truncated file and a missing manifest are named too.
+    opt = folder / "optimizer.safetensors"
+    opt.write_bytes(opt.read_bytes()[:10])
+    weights.write_bytes(original)
+    with pytest.raises(ckpt.CheckpointError, match="optimizer.safetensors"):
+        ckpt.verify(folder)
+    (folder / "manifest.json").unlink()
+    with pytest.raises(ckpt.CheckpointError, match="manifest.json"):
+        ckpt.verify(folder)
+
+
+@pytest.mark.slow
+def test_interrupted_save_never_looks_like_a_checkpoint(tmp_path, tmp_path_factory):
+    run = e2e_run(tmp_path_factory.getbasetemp())
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    half = copy / "checkpoints" / ".tmp-step-0000009-123"
+    half.mkdir()
+    (half / "weights.safetensors").write_bytes(b"partial")
+    assert [s for s, _ in ckpt.list_checkpoints(copy)] == [1, 2]
+    (step, _), = ckpt.resolve(copy, "last")
+    assert step == 2
+    with pytest.raises(ckpt.CheckpointError, match="no checkpoint at step 9"):
+        ckpt.resolve(copy, 9)
+
+
+@pytest.mark.slow
+def test_language_policy_trains_and_reloads(tmp_path, data_root):
+    """CLIPort (random-init CLIP, language batches) trains a step; the checkpoint reloads to the
+    same weights and predictions."""
+    import cliport
+    from cliport import data, envs
+
+    run = tmp_path / "clip"
+    res = tr.train("cliport", TASK, 1, 1, run, overrides=TINY_CLIPORT, data_dir=data_root, progress=False,
+                   amp="bf16")
+    assert len(res.losses) == 1 and np.isfinite(res.losses[0]["total"])
+    folder = run / "checkpoints" / "step-0000001"
+    policy = cliport.load(folder)
+    saved = _weights(folder)
+    state = policy.state_dict()
+    assert all(torch.equal(state[k], saved[k]) for k in saved)
+    ep = data.read_episode_by_seed(data_root, TASK, "val", data.seeds(data_root, TASK, "val")[0])
+    obs = envs.policy_input(ep.observation(0))
+    a1 = policy.act(obs, ep.instructions[0])
+    a2 = cliport.load(folder).act(obs, ep.instructions[0])
+    assert a1.pick == a2.pick and a1.place == a2.place
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_two_gloo_processes_equal_one_with_the_doubled_batch(tmp_path, data_root):
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    args = ["train", "--preset", "transporter", "--task", TASK, "--demos", "2", "--steps", "2",
+            "--set", TINY_TRANSPORTER[0], "--data", str(data_root), "--seed", "1", "--save-steps", "2",
+            "--no-progress"]
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
+           "--master_port", str(_free_port()), "-m", "cliport", *args, "--batch-size", "1",
+           "--out", str(tmp_path / "ddp")]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1800)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    single = tr.train("transporter", TASK, 2, 2, tmp_path / "one", batch_size=2, overrides=TINY_TRANSPORTER,
+                      data_dir=data_root, seed=1, save_steps=[2], progress=False)
+    ddp = [json.loads(l) for l in (tmp_path / "ddp" / "metrics.jsonl").read_text().splitlines()]
+    assert [l["step"] for l in ddp] == [1, 2]
+    run = json.loads((tmp_path / "ddp" / "run.json").read_text())
+    assert run["world_size"] == 2 and run["batch_size"] == 2
+    for d, s in zip(ddp, single.losses):
+        for k in ("pick", "place", "total"):
+            assert d[k] == pytest.approx(s[k], rel=1e-4, abs=1e-7)
+    a = _weights(tmp_path / "ddp" / "checkpoints" / "step-0000002")
+    b = _weights(tmp_path / "one" / "checkpoints" / "step-0000002")
+    # Adam normalises the update, so float noise in tiny gradients can move a weight by up to lr.
+    worst = max((a[k] - b[k]).abs().max().item() for k in a)
+    assert worst <= 2.5 * tr.LR
