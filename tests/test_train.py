@@ -7,6 +7,7 @@ resume).
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -31,22 +32,48 @@ TINY_CLIPORT = ["streams.semantic.vision.weights=null", "streams.semantic.text.w
 N_EPISODES = {"train": 2, "val": 2, "test": 2}
 
 
+def _shared(base: Path) -> Path:
+    # Under pytest-xdist every worker has its own base folder; share the parent instead.
+    base = Path(base)
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
+@contextlib.contextmanager
+def _locked(base: Path):
+    """Serialise the set-up between xdist workers (POSIX file lock; no-op elsewhere)."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        yield
+        return
+    with open(base / "cliport-e2e.lock", "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 def e2e_data(base: Path) -> Path:
     """A data root with 2 train, 2 val and 2 test episodes of TASK (generated once)."""
     from cliport import data
 
-    root = Path(base) / "cliport-e2e-data"
-    for split, n in N_EPISODES.items():
-        data.generate(TASK, split, n, root, progress=False)
+    base = _shared(base)
+    root = base / "cliport-e2e-data"
+    with _locked(base):
+        for split, n in N_EPISODES.items():
+            data.generate(TASK, split, n, root, progress=False)
     return root
 
 
 def e2e_run(base: Path) -> Path:
     """A transporter run trained 2 steps with checkpoints at steps 1 and 2 (trained once)."""
     root = e2e_data(base)
-    run = Path(base) / "cliport-e2e-run"
-    tr.train("transporter", TASK, 2, 2, run, overrides=TINY_TRANSPORTER, data_dir=root, seed=0,
-             save_steps=[1, 2], progress=False)
+    base = _shared(base)
+    run = base / "cliport-e2e-run"
+    with _locked(base):
+        tr.train("transporter", TASK, 2, 2, run, overrides=TINY_TRANSPORTER, data_dir=root, seed=0,
+                 save_steps=[1, 2], progress=False)
     return run
 
 
