@@ -2,7 +2,9 @@
 
 Runs the scripted oracle on seeded episodes and prints one JSON line per episode (score, steps,
 seconds for the reset and per action) and one summary line per task (success rate, seconds per
-reset, seconds per oracle step, episodes per minute). Run it by hand, never inside tests.
+reset, seconds per oracle step, episodes per minute, and the same in CPU seconds). The renderer
+may print its own lines on stdout: read the lines that start with "{". Run it by hand, never
+inside tests.
 
     python bench/bench_sim_tasks.py                                     # this file's default tasks
     python bench/bench_sim_tasks.py --tasks align-rope --episodes 10
@@ -23,9 +25,9 @@ DEFAULT_TASKS = (
 
 
 def run_episode(env, seed: int) -> dict:
-    start = time.perf_counter()
+    start, cpu0 = time.perf_counter(), time.process_time()
     _, info = env.reset(seed=seed)
-    reset_s = time.perf_counter() - start
+    reset_s, cpu1 = time.perf_counter() - start, time.process_time()
     lang_goal = info["lang_goal"]
     steps, start = 0, time.perf_counter()
     failure = None
@@ -39,11 +41,13 @@ def run_episode(env, seed: int) -> dict:
         failure = info.get("failure", failure)
         if terminated or truncated:
             break
-    act_s = time.perf_counter() - start
+    act_s, cpu2 = time.perf_counter() - start, time.process_time()
     return {"seed": seed, "lang_goal": lang_goal, "score": round(float(info["score"]), 4),
             "success": bool(info["score"] >= 0.99), "steps": steps, "reset_s": round(reset_s, 3),
             "step_s": round(act_s / max(steps, 1), 3), "episode_s": round(reset_s + act_s, 3),
-            "sim_steps": int(info["sim_steps"]), "failure": failure}
+            "sim_steps": int(info["sim_steps"]), "failure": failure,
+            # CPU seconds of this process (all its threads): a figure that a loaded machine inflates less
+            "reset_cpu_s": round(cpu1 - cpu0, 3), "step_cpu_s": round((cpu2 - cpu1) / max(steps, 1), 3)}
 
 
 def main(argv=None) -> int:
@@ -76,6 +80,8 @@ def main(argv=None) -> int:
             "s_per_reset": round(sum(r["reset_s"] for r in rows) / max(len(rows), 1), 3),
             "s_per_step": round(sum(r["step_s"] * r["steps"] for r in rows) / max(n_steps, 1), 3),
             "episodes_per_min": round(60 * len(rows) / total_s, 3) if total_s else None,
+            "cpu_s_per_reset": round(sum(r["reset_cpu_s"] for r in rows) / max(len(rows), 1), 3),
+            "cpu_s_per_step": round(sum(r["step_cpu_s"] * r["steps"] for r in rows) / max(n_steps, 1), 3),
         }), flush=True)
     return 0
 
