@@ -416,3 +416,39 @@ def test_task_registry_and_cli(capsys):
     assert "towers-of-hanoi-seq-full" in out and "14" in out and "pick_place" in out
     assert main(["--json"]) == 0
     assert '"task": "put-block-in-bowl-full"' in capsys.readouterr().out
+
+
+class PushBlock(Task):
+    """A small block in front of the spatula, for the push primitive."""
+
+    ee = "spatula"
+    primitive = "push"
+    max_steps = 2
+
+    def reset(self, env, rng):
+        self.block = env.add_object(assets.path("small-block"), ((0.5, 0.0, 0.005), (0, 0, 0, 1)), "rigid", size=(0.01,) * 3)
+        self.add_goal([(self.block, 0.0)], np.ones((1, 1)), [_pose(0.6, 0.0)], replace=True, rotations=False,
+                      metric="pose", max_reward=1.0, lang_goal="push the block")
+
+
+@pytest.mark.parametrize("original", [False, True])
+def test_push_moves_a_block_along_the_push(original):
+    env = CliportEnv(PushBlock, task_options={"primitive_options": {"original_targets": original}})
+    try:
+        env.reset(seed=0)
+        assert env.ee.check_grasp() is False
+        start = env.pose(env.task.block)[0]
+        obs, reward, terminated, truncated, info = env.step({"pick": [0.45, 0.0, 0.0, 0.0], "place": [0.62, 0.0, 0.0, 0.0]})
+        assert "failure" not in info, info.get("failure")
+        end = env.pose(env.task.block)[0]
+        tip = env.robot.tip_pose()[0]
+        assert tip[0] == pytest.approx(0.62 - 0.05, abs=0.003) and tip[2] == pytest.approx(0.31, abs=0.003)
+        if not original:
+            # a straight push moves the block forward; the push stops 5 cm short of the end
+            assert end[0] - start[0] > 0.03
+            assert abs(end[1] - start[1]) < 0.02
+        else:
+            # the original's joint-space moves arc over a 1 cm block: it may stay in place
+            assert end[0] - start[0] > -0.005
+    finally:
+        env.close()

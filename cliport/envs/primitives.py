@@ -120,7 +120,9 @@ class Push:
     The start is moved back 2 cm and the end 5 cm along the push direction, the tip runs at
     ``z`` (0.005) with its x axis along the push, approached from and left at ``over_z``
     (0.31). Unlike the original, whose loop sent every step the same target, the push advances
-    ``push_step`` metres per simulation step along the whole segment.
+    ``push_step`` metres per simulation step along the whole segment. ``original_targets=True``
+    reproduces the original: floor(length / 1 cm) joint moves toward the same point
+    ``start + d * n * 1 cm`` at joint speed 0.003, then one to the end.
     """
 
     z: float = 0.005
@@ -128,6 +130,7 @@ class Push:
     push_step: float = 0.001
     transit_speed: float = 0.01
     max_steps: int = 6000
+    original_targets: bool = False
 
     def __call__(self, env, pose0, pose1) -> MotionResult:
         robot = env.robot
@@ -150,8 +153,16 @@ class Push:
         res = robot.move_line(over0, (p0, rot), step_length=0.004, ik_every=2, step=env.sim_step, max_steps=self.max_steps)
         if not res.ok:
             return MotionResult(False, f"lowering to the push start: {res.reason}")
-        res = robot.move_line((p0, rot), (p1, rot), step_length=self.push_step, ik_every=2, speed=0.003,
-                              step=env.sim_step, max_steps=self.max_steps)
+        if self.original_targets:
+            n = int(np.floor(np.linalg.norm(p1 - p0) / 0.01))
+            for _ in range(n):
+                res = robot.movep((p0 + d * n * 0.01, rot), speed=0.003, step=env.sim_step, max_steps=self.max_steps)
+                if not res.ok:
+                    return MotionResult(False, f"pushing: {res.reason}")
+            res = robot.movep((p1, rot), speed=0.003, step=env.sim_step, max_steps=self.max_steps)
+        else:
+            res = robot.move_line((p0, rot), (p1, rot), step_length=self.push_step, ik_every=2, speed=0.003,
+                                  step=env.sim_step, max_steps=self.max_steps)
         if not res.ok:
             return MotionResult(False, f"pushing: {res.reason}")
         res = robot.move_line((p1, rot), over1, step_length=0.004, ik_every=2, step=env.sim_step, max_steps=self.max_steps)
