@@ -192,6 +192,9 @@ def test_verify_cli_reports_bad_file(tmp_path, capsys):
     assert data_main(["verify", str(rep.path)]) == 0
     assert data_main(["verify", str(tmp_path)]) == 0
     assert data_main(["info", str(rep.path)]) == 0
+    from cliport.cli import main
+
+    assert main(["data", "info", str(tmp_path)]) == 0  # through the `cliport` dispatcher
     out = capsys.readouterr().out
     assert '"n_episodes": 3' in out and '"split": "val"' in out
     victim = rep.path / "episodes" / f"seed-{rep.seeds[1]:06d}.npz"
