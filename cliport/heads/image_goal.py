@@ -70,11 +70,12 @@ class TransportImageGoal(Transport):
         output_fusion: Annotated[dict | None, Child("fusions")] = None,
         correlation: Literal["direct", "fft"] = "direct",
         resample: Literal["exact", "original"] = "exact",
+        rotation: Literal["exact", "kornia"] = "exact",
         loss_reduction: Reduction = "mean",
     ):
         super().__init__(streams=streams, in_channels=in_channels, n_rotations=n_rotations, crop_size=crop_size,
                          kernel_dim=kernel_dim, output_fusion=output_fusion, correlation=correlation,
-                         resample=resample, loss_reduction=loss_reduction)
+                         resample=resample, rotation=rotation, loss_reduction=loss_reduction)
 
     def _build(self, streams, in_channels, output_fusion) -> None:
         super()._build(streams, in_channels, output_fusion)

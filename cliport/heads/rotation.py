@@ -42,7 +42,8 @@ def _sample(x: torch.Tensor, src_x: torch.Tensor, src_y: torch.Tensor) -> torch.
 
 
 def rotated_crops(
-    x: torch.Tensor, pivots: torch.Tensor, angles: torch.Tensor, size: int
+    x: torch.Tensor, pivots: torch.Tensor, angles: torch.Tensor, size: int, *,
+    kornia_pad: int | None = None,
 ) -> torch.Tensor:
     """``size`` x ``size`` windows of ``x`` rotated about each pivot, one per angle.
 
@@ -51,6 +52,12 @@ def rotated_crops(
     image ``b`` rotated by ``angles[r]``. Crop pixel ``(size//2, size//2)`` is the pivot; rows
     ``u - size//2 ... u + size - size//2 - 1``, as the original's ``crop`` after ``ImageRotator``.
     At angle 0 the crop is the plain window (outside the image: zeros).
+
+    ``kornia_pad=p`` reproduces the original's sampling instead: kornia 0.4.1 ``warp_affine`` of
+    the image zero-padded by ``p`` (size ``Hp x Wp``), which normalises pixel coordinates by
+    ``(W-1)`` but samples with ``align_corners=False``. In pixel coordinates that is
+    ``src = S M S^-1 (dst + 1/2 - S c) + S c - 1/2`` with ``S = diag(Wp/(Wp-1), Hp/(Hp-1))``:
+    a rotation about a point up to half a pixel off the pivot, slightly anisotropic.
     """
     b, c, h, w = x.shape
     r = angles.shape[0]
@@ -59,11 +66,21 @@ def rotated_crops(
     dy, dx = torch.meshgrid(offsets, offsets, indexing="ij")  # [S, S] destination offsets
     cos = torch.cos(angles.to(device=x.device, dtype=work)).view(r, 1, 1)
     sin = torch.sin(angles.to(device=x.device, dtype=work)).view(r, 1, 1)
-    off_x = cos * dx - sin * dy  # [R, S, S] source offsets
-    off_y = sin * dx + cos * dy
     piv = pivots.to(device=x.device, dtype=work)
-    src_y = piv[:, 0].view(b, 1, 1, 1) + off_y  # [B, R, S, S]
-    src_x = piv[:, 1].view(b, 1, 1, 1) + off_x
+    if kornia_pad is None:
+        off_x = cos * dx - sin * dy  # [R, S, S] source offsets
+        off_y = sin * dx + cos * dy
+        src_y = piv[:, 0].view(b, 1, 1, 1) + off_y  # [B, R, S, S]
+        src_x = piv[:, 1].view(b, 1, 1, 1) + off_x
+    else:
+        p = int(kornia_pad)
+        sy, sx = (h + 2 * p) / (h + 2 * p - 1), (w + 2 * p) / (w + 2 * p - 1)
+        cy = (piv[:, 0] + p).view(b, 1, 1, 1)  # pivot in padded coordinates
+        cx = (piv[:, 1] + p).view(b, 1, 1, 1)
+        qx = (cx + dx + 0.5 - sx * cx) / sx  # S^-1 (dst + 1/2 - S c)
+        qy = (cy + dy + 0.5 - sy * cy) / sy
+        src_x = sx * (cos * qx - sin * qy) + sx * cx - 0.5 - p
+        src_y = sy * (sin * qx + cos * qy) + sy * cy - 0.5 - p
     # all R crops of one image in one sampling call: stack them along the grid's rows
     out = _sample(x, src_x.reshape(b, r * size, size), src_y.reshape(b, r * size, size))  # [B, C, R*S, S]
     return out.view(b, c, r, size, size).transpose(1, 2).reshape(b * r, c, size, size)

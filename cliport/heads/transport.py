@@ -6,6 +6,10 @@
    (``[B*R, 6, c, c]``, row ``b*R + r``) -> query FCN -> ``[B*R, kernel_dim, c, c]`` kernels.
 3. Logits ``[B, R, H, W]``: the cross-correlation of each sample's R kernels with its key
    features (:func:`cliport.heads.correlation.transport_correlation`).
+
+Switches for the original's numerics: ``resample: original`` (its one-pixel resize of the
+correlation) and ``rotation: kornia`` (its kornia 0.4.1 crop sampling, up to half a pixel off
+the pivot); the defaults are the exact versions.
 """
 from __future__ import annotations
 
@@ -57,6 +61,7 @@ class Transport(nn.Module):
         output_fusion: Annotated[dict | None, Child("fusions")] = {"type": "conv"},  # noqa: B006 - read only
         correlation: Literal["direct", "fft"] = "direct",
         resample: Literal["exact", "original"] = "exact",
+        rotation: Literal["exact", "kornia"] = "exact",
         loss_reduction: Reduction = "mean",
     ):
         super().__init__()
@@ -69,6 +74,7 @@ class Transport(nn.Module):
         self.kernel_dim = kernel_dim
         self.correlation = correlation
         self.resample = resample
+        self.rotation = rotation
         self.loss_reduction = loss_reduction
         self._build(streams, in_channels, output_fusion)
 
@@ -93,7 +99,8 @@ class Transport(nn.Module):
     def crops(self, image: torch.Tensor, pivot: torch.Tensor) -> torch.Tensor:
         """The R rotated crops around each pivot, ``[B*R, C, crop, crop]`` (row ``b*R + r``)."""
         angles = rotation_angles(self.n_rotations, device=image.device)
-        return rotated_crops(image, pivot, angles, self.crop_size)
+        kornia_pad = self.pad if self.rotation == "kornia" else None
+        return rotated_crops(image, pivot, angles, self.crop_size, kornia_pad=kornia_pad)
 
     def correlate(self, key: torch.Tensor, kernels: torch.Tensor, out_size) -> torch.Tensor:
         return transport_correlation(key, kernels, out_size, pad=self.pad, method=self.correlation,
@@ -127,4 +134,5 @@ class Transport(nn.Module):
 
     def extra_repr(self) -> str:
         return (f"n_rotations={self.n_rotations}, crop_size={self.crop_size}, kernel_dim={self.kernel_dim}, "
-                f"correlation={self.correlation!r}, resample={self.resample!r}, loss_reduction={self.loss_reduction!r}")
+                f"correlation={self.correlation!r}, resample={self.resample!r}, rotation={self.rotation!r}, "
+                f"loss_reduction={self.loss_reduction!r}")
