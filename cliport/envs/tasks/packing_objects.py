@@ -97,7 +97,8 @@ class PackingObjects(Task):
     """Options: ``catalog`` ("google" or "builtin"), ``split`` ("seen" or "unseen"), ``group``
     (False: -seq, True: -group), ``objects_dir`` (Google meshes folder; default
     ``$CLIPORT_GOOGLE_OBJECTS``), ``place_targets`` ("center": every object's target is the box
-    centre, as the original; "slots": its own k-d leaf, which packs instead of stacking),
+    centre, as the original; "slots": its own k-d leaf, kept clear of the walls, which packs
+    instead of stacking; default: "center" for the Google objects, "slots" for the built-in ones),
     ``tilt`` ("slight": -20 degrees about x after the random yaw, as the original intended;
     "original": the original's quaternion product that mixes up component orders), ``scale_factor``
     (Google meshes: uniform scale = largest leaf side x 5, as the original) and ``builtin_fit``
@@ -112,7 +113,7 @@ class PackingObjects(Task):
     split: str = "seen"
     group: bool = False
     objects_dir: str | None = None
-    place_targets: str = "center"
+    place_targets: str | None = None
     tilt: str = "slight"
     scale_factor: float = 5.0
     builtin_fit: float = 0.5
@@ -124,6 +125,8 @@ class PackingObjects(Task):
         return objects.object_names(self.catalog, self.split, self.mode)
 
     def reset(self, env, rng: np.random.Generator) -> None:
+        if self.place_targets is None:
+            self.place_targets = "center" if self.catalog == "google" else "slots"
         if self.place_targets not in ("center", "slots"):
             raise ValueError(f"place_targets must be 'center' or 'slots', got {self.place_targets!r}")
         if self.tilt not in ("slight", "original"):

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from .. import assets, kitting
-from ..task import COLORS, Task, split_colors
+from ..task import COLORS, Task, box_points, split_colors
 from . import register
 
 TEMPLATE = "pack the {obj} in the brown box"
@@ -22,8 +22,6 @@ OBJECT_SAMPLE_SIZE = (0.08, 0.08, 0.02)
 def shape_points(index: int, spacing: float = 0.02) -> np.ndarray:
     """[3, N] sample points of a kitting shape in its body frame for the 'zone' metric: the grid
     of ``box_points`` over the shape's mesh bounding box (z from the bottom face up)."""
-    from ..task import box_points
-
     allp = np.concatenate(kitting.shape_pieces(index)) * kitting.MESH_UNIT_XY
     lo, hi = allp.min(0), allp.max(0)
     height = kitting.MESH_HEIGHT_UNITS * kitting.OBJECT_SCALE[2]
@@ -34,7 +32,10 @@ def shape_points(index: int, spacing: float = 0.02) -> np.ndarray:
 
 @register("packing-shapes")
 class PackingShapes(Task):
-    """Options: ``n_objects`` (5), ``container_xy`` ((0.10, 0.15): range of the box's sides)."""
+    """Options: ``n_objects`` (5), ``container_xy`` ((0.10, 0.15): range of the box's sides),
+    ``zone_points`` ("mesh": the 2 cm grid over the shape's bounding box; "original": the
+    original's single point at the body origin, from the grid over the visual "dimensions" that
+    PyBullet reports for a mesh, i.e. its scale)."""
 
     max_steps = 1
     #: lift, carry and retreat at 0.004 (the core default 0.01 retreats 9 mm per step right after the
@@ -44,8 +45,11 @@ class PackingShapes(Task):
     n_objects: int = 5
     container_xy: tuple = (0.10, 0.15)
     container_height: float = 0.05
+    zone_points: str = "mesh"
 
     def reset(self, env, rng: np.random.Generator) -> None:
+        if self.zone_points not in ("mesh", "original"):
+            raise ValueError(f"zone_points must be 'mesh' or 'original', got {self.zone_points!r}")
         n = int(self.n_objects)
         pool = np.asarray(kitting.TRAIN_SHAPES if self.mode == "train" else kitting.TEST_SHAPES)
         if not 1 <= n <= len(pool):
@@ -66,7 +70,10 @@ class PackingShapes(Task):
             pose = self.random_pose_or_fail(env, OBJECT_SAMPLE_SIZE, rng)
             body = env.add_object(kitting.shape_urdf(shapes[i]), pose, color=colors[i % len(colors)],
                                   size=kitting.shape_size(shapes[i]))
-            points[body] = shape_points(shapes[i])
+            if self.zone_points == "mesh":
+                points[body] = shape_points(shapes[i])
+            else:
+                points[body] = box_points(kitting.OBJECT_SCALE)
             objs.append((body, 0.0))
 
         target = objs[0]
