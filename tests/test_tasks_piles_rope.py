@@ -183,7 +183,7 @@ def test_packing_boxes_pairs_scene(variant):
         assert np.array_equal(goal.matches, np.eye(len(goal.objs)))
         boxes = [b for b, _ in goal.objs]
         assert len(relevant) == min(2, len(boxes))
-        assert {_color_name(env, b) for b in boxes} <= set(relevant)
+        assert {_color_name(env, b) for b in boxes} == set(relevant)  # every named color is there
         distractors = [b for b in env.obj_ids["rigid"] if b not in boxes]
         assert len(distractors) <= 4
         assert all(_color_name(env, b) in _allowed_colors(task_id) and _color_name(env, b) not in relevant

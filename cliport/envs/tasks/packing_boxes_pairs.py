@@ -83,6 +83,9 @@ class PackingBoxesPairs(Task):
     #: ``False`` keeps the original's target, 2.5 cm above it (the leaf centre taken in the
     #: container's centre frame); only the oracle's place height differs
     rest_targets_on_bottom = True
+    #: ``True`` recolors one box when the random coloring left a named color without a box, so
+    #: the instruction never names a color absent from the scene; ``False`` is the original
+    every_named_color_present = True
 
     def __init__(self, mode: str = "train", **options):
         super().__init__(mode, **options)
@@ -104,14 +107,17 @@ class PackingBoxesPairs(Task):
 
         # Relevant boxes: one per leaf; the target is the leaf's slot in the container, the box
         # starts at a random free pose.
+        box_colors = [relevant[int(rng.integers(n_relevant))] for _ in leaves]
+        if self.every_named_color_present and len(set(box_colors)) < n_relevant:
+            missing = next(c for c in relevant if c not in box_colors)
+            box_colors[int(rng.integers(len(leaves)))] = missing
         objs, targets, points = [], [], {}
-        for leaf in leaves:
+        for leaf, color in zip(leaves, box_colors):
             size = leaf[3:] - leaf[:3]
             slot = leaf[:3] + size / 2 - np.array([half[0], half[1], 0.0])
             if self.rest_targets_on_bottom:
                 slot[2] = -half[2] + PLATE / 2 + size[2] / 2
             target = multiply(zone_pose, (slot, IDENTITY))
-            color = relevant[int(rng.integers(n_relevant))]
             pose = self.get_random_pose(env, size, rng)
             if pose[0] is None:
                 raise SceneError(f"packing-boxes-pairs: no free space for a box of size {tuple(np.round(size, 3))}")
