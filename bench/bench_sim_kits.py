@@ -13,8 +13,25 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
+import sys
 import time
+
+_OUT = sys.stdout
+
+
+def _quiet_native_stdout() -> None:
+    """Send what native code (PyBullet, EGL) prints on fd 1 to stderr, so stdout holds only the
+    JSON lines."""
+    global _OUT
+    sys.stdout.flush()
+    _OUT = os.fdopen(os.dup(1), "w", buffering=1)
+    os.dup2(2, 1)
+
+
+def emit(**record) -> None:
+    print(json.dumps(record), file=_OUT, flush=True)
 
 #: task -> default mode (the evaluation split where it differs from training)
 DEFAULT_TASKS = {
@@ -73,6 +90,7 @@ def main(argv=None) -> int:
     parser.add_argument("--seed0", type=int, default=0)
     parser.add_argument("--renderer", default="auto", choices=("auto", "egl", "tiny"))
     args = parser.parse_args(argv)
+    _quiet_native_stdout()
 
     from cliport import envs
 
@@ -83,12 +101,12 @@ def main(argv=None) -> int:
         for k in range(args.episodes):
             row = run_episode(env, args.seed0 + k)
             rows.append(row)
-            print(json.dumps({"task": task, "mode": mode, "renderer": env.renderer, **row}), flush=True)
+            emit(task=task, mode=mode, renderer=env.renderer, **row)
         renderer = env.renderer
         env.close()
         wall = sum(r["episode_s"] for r in rows)
         cpu = sum(r["episode_cpu_s"] for r in rows)
-        print(json.dumps({
+        emit(**{
             "summary": task, "mode": mode, "renderer": renderer, "cpu": platform.processor() or platform.machine(),
             "episodes": len(rows), "successes": sum(r["success"] for r in rows),
             "mean_score": round(sum(r["score"] for r in rows) / max(len(rows), 1), 4),
@@ -97,7 +115,7 @@ def main(argv=None) -> int:
             "s_per_step": _mean(rows, "step_s", "steps"), "cpu_s_per_step": _mean(rows, "step_cpu_s", "steps"),
             "episodes_per_min": round(60 * len(rows) / wall, 3) if wall else None,
             "episodes_per_cpu_min": round(60 * len(rows) / cpu, 3) if cpu else None,
-        }), flush=True)
+        })
     return 0
 
 
