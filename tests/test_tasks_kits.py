@@ -246,8 +246,8 @@ GOOGLE_TASKS = ["packing-seen-google-objects-seq", "packing-seen-google-objects-
 #: (task, mode) pairs of the oracle test: evaluation splits where they differ from training
 ORACLE_CASES = [("assembling-kits-seq-seen-colors", "test"), ("assembling-kits-seq-unseen-colors", "test"),
                 ("assembling-kits-seq-full", "train"), ("packing-shapes", "test"),
-                ("packing-seen-builtin-objects-seq", "train"), ("packing-seen-builtin-objects-group", "val"),
-                ("packing-unseen-builtin-objects-seq", "test"), ("packing-unseen-builtin-objects-group", "train")]
+                ("packing-seen-builtin-objects-seq", "train"), ("packing-seen-builtin-objects-group", "train"),
+                ("packing-unseen-builtin-objects-seq", "test"), ("packing-unseen-builtin-objects-group", "test")]
 
 
 @pytest.fixture(scope="module")
