@@ -39,6 +39,7 @@ import numpy as np
 import yaml
 
 from cliport import checkpoint as ckpt
+from cliport import train as _train  # noqa: F401  (imports torch._dynamo before any simulator; see train.py)
 
 __all__ = ["Table", "load_table", "run_table", "write_outputs", "main", "TableError"]
 
@@ -391,7 +392,8 @@ def cells_csv(cells: list[dict]) -> str:
 
 def average_plot(table: Table, cells: list[dict], path: Path, key: str | None = None) -> None:
     """Mean score over tasks vs demos, one line per method; seen and unseen tasks in separate
-    panels when the table has both (the paper's average plot)."""
+    panels when the table has both (the paper's average plot). A point is drawn only when every
+    task of the panel that the row covers has a score."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -405,9 +407,11 @@ def average_plot(table: Table, cells: list[dict], path: Path, key: str | None = 
     for ax, (name, tasks) in zip(axes[0], groups.items()):
         for row in table.rows:
             xs, ys = [], []
+            covered = [t for t in tasks if row.tasks is None or t in row.tasks]
             for d in table.demos:
-                means = [s[0] for t in tasks if (s := _stats(cells, row.label, t, d, key)) is not None]
-                if means:
+                means = [s[0] for t in covered if (s := _stats(cells, row.label, t, d, key)) is not None]
+                # A point is the average over all of the row's tasks in the panel, or nothing.
+                if covered and len(means) == len(covered):
                     xs.append(d)
                     ys.append(float(np.mean(means)))
             if xs:

@@ -39,9 +39,9 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="cliport quickstart", description=__doc__.splitlines()[0])
     p.add_argument("--out", default="cliport-quickstart", help="output folder")
     p.add_argument("--task", default=TASK)
-    p.add_argument("--demos", type=int, default=5, help="training demonstrations")
-    p.add_argument("--steps", type=int, default=60, help="training iterations per method")
-    p.add_argument("--batch-size", type=int, default=4)
+    p.add_argument("--demos", type=int, default=4, help="training demonstrations")
+    p.add_argument("--steps", type=int, default=24, help="training iterations per method")
+    p.add_argument("--batch-size", type=int, default=1)
     p.add_argument("--episodes", type=int, default=3, help="val and test episodes")
     p.add_argument("--workers", type=int, default=1, help="demo generation workers")
     p.add_argument("--seed", type=int, default=0)
@@ -51,10 +51,10 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
+    from cliport import train as tr  # first: see the note on torch._dynamo in train.py
     from cliport import data
     from cliport import evaluate as ev
     from cliport import show
-    from cliport import train as tr
 
     start = time.perf_counter()
     out = Path(args.out)

@@ -28,6 +28,15 @@ import torch
 
 from cliport import checkpoint as ckpt
 
+# torch.optim imports torch._dynamo (and with it triton) on the first optimizer. Importing triton
+# after PyBullet's EGL renderer plugin is loaded crashes the process (seen with torch 2.14), which
+# happens when demos are generated or episodes played before training in one process (ablate,
+# quickstart, tests). Importing it here, before any simulator, avoids that.
+try:
+    import torch._dynamo  # noqa: F401
+except Exception:  # pragma: no cover - builds without dynamo
+    pass
+
 __all__ = ["SAVE_STEPS", "save_steps_for", "train", "main", "TrainResult", "sample_seeds"]
 
 #: The original's checkpoint steps (REFERENCE D.2); truncated to the run's length.
