@@ -12,7 +12,8 @@ Formulations (``method``):
 * ``"direct"``: the sum above, computed by :class:`StripCorrelation`, a custom autograd function
   whose forward and both gradients are GEMMs over width-unfolded strips of the key (one GEMM
   per kernel row). oneDNN's ``conv2d`` backward for 36 kernels of 3x64x64 over a 3x384x224 map
-  takes minutes on a small CPU; this takes about a second (see ``bench/bench_heads.py``).
+  takes minutes on a small CPU; this runs at GEMM speed, within about 1.5x of the FLOP floor
+  (about 135 GFLOP per forward + backward at batch 1; see ``bench/bench_heads.py``).
 * ``"fft"``: the same correlation through ``torch.fft.rfft2`` (circular correlation at the key's
   size, which equals the valid correlation on the returned window). Fastest on CPU, but its
   rounding differs from the direct sum (relative error around 1e-6 in float32).
