@@ -309,7 +309,7 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
     data_dir = Path(data_dir) if data_dir is not None else run_dir.parent / "data"
     run_args = {"preset": preset if isinstance(preset, str) else None, "task": task, "n_demos": int(demos),
                 "batch_size": int(global_batch), "seed": int(seed), "spec": spec, "steps": int(steps),
-                "data_dir": str(data_dir), "amp": amp, "world_size": dist_info.world}
+                "data_dir": str(data_dir.resolve()), "amp": amp, "world_size": dist_info.world}
     _check_run_args(run_dir, run_args)
     checkpoint_steps = save_steps_for(steps, save_steps)
 
