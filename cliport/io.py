@@ -5,9 +5,10 @@ import json
 import os
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import torch
+if TYPE_CHECKING:  # torch is imported where it is used, so `import cliport` stays light
+    import torch
 
 WEIGHTS_FILE = "weights.safetensors"
 SPEC_FILE = "spec.json"
@@ -48,7 +49,7 @@ def read_json(path: str | os.PathLike) -> Any:
         raise ValueError(f"{path}: not valid JSON ({err})") from None
 
 
-def save(policy: torch.nn.Module, directory: str | os.PathLike) -> Path:
+def save(policy: "torch.nn.Module", directory: str | os.PathLike) -> Path:
     """Write the policy's weights (trainable parts and buffers; frozen shared encoders are not
     part of its state) as safetensors, and its resolved spec as JSON, into ``directory``."""
     from safetensors.torch import save as save_tensors
@@ -66,7 +67,7 @@ def save(policy: torch.nn.Module, directory: str | os.PathLike) -> Path:
     return directory
 
 
-def load_state(path: str | os.PathLike, device: str | torch.device = "cpu") -> dict[str, torch.Tensor]:
+def load_state(path: str | os.PathLike, device: "str | torch.device" = "cpu") -> "dict[str, torch.Tensor]":
     """Read a safetensors file with an error naming the file when it is missing or damaged."""
     from safetensors import SafetensorError
     from safetensors.torch import load_file
@@ -80,7 +81,7 @@ def load_state(path: str | os.PathLike, device: str | torch.device = "cpu") -> d
         raise ValueError(f"{path}: not a readable safetensors file ({err})") from None
 
 
-def load(directory: str | os.PathLike, device: str | torch.device = "cpu", overrides=None) -> torch.nn.Module:
+def load(directory: str | os.PathLike, device: "str | torch.device" = "cpu", overrides=None) -> "torch.nn.Module":
     """Rebuild a policy from the spec saved beside its weights and load the weights.
 
     ``overrides`` (dotted ``key=value`` strings) may change how pretrained encoders are found
