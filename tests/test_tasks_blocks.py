@@ -60,6 +60,8 @@ def test_oracle_solves_the_task(task, variant):
             if "failure" in info:
                 failures.append(info["failure"])
         successes = sum(s > 0.99 for s in scores)
+        print(f"oracle {task}-{variant} ({mode}): {successes}/{N_EPISODES} episodes with total reward > 0.99; "
+              f"scores {[round(s, 3) for s in scores]}; failures {failures}")
         needed = N_EPISODES - max(1, N_EPISODES // 10) if N_EPISODES > 1 else 1
         assert successes >= needed, (scores, failures)
     finally:

@@ -51,6 +51,7 @@ class PickPlace:
     margin: float = 0.03
     fast_step: float = 0.004
     descent_step: float = 0.0005
+    retreat_clearance: float = 0.02
     max_steps: int = 6000
 
     def _descend(self, env, start, target) -> MotionResult:
@@ -105,9 +106,14 @@ class PickPlace:
             ee.release()
             return MotionResult(False, f"descending to the place pose: {res.reason}")
         ee.release()
+        # leave slowly for the first centimetres so the released object is not disturbed
         here = robot.tip_pose()
-        res = robot.move_line((here[0], pose1[1]), offset(pose1, self.approach), step_length=3 * lift_step,
-                              speed=self.transit_speed, step=env.sim_step, max_steps=self.max_steps)
+        clear = (here[0] + offset((np.zeros(3), pose1[1]), self.retreat_clearance)[0], pose1[1])
+        res = robot.move_line((here[0], pose1[1]), clear, step_length=self.descent_step * 2, speed=self.speed,
+                              step=env.sim_step, max_steps=self.max_steps)
+        if res.ok:
+            res = robot.move_line(clear, offset(pose1, self.approach), step_length=3 * lift_step,
+                                  speed=self.transit_speed, step=env.sim_step, max_steps=self.max_steps)
         if not res.ok:
             return MotionResult(False, f"moving away after the place: {res.reason}")
         return MotionResult(True)

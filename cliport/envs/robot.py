@@ -182,8 +182,17 @@ class UR5:
             )
             step()
             if stop is not None and stop():
+                self.hold()
                 return MotionResult(True, steps=n, stopped=True)
         return MotionResult(False, f"joint motion did not converge within {max_steps} simulation steps", max_steps)
+
+    def hold(self) -> None:
+        """Command the current joint angles, so the arm stops where it is (for example on
+        contact, instead of pressing on toward a target below the surface)."""
+        self.p.setJointMotorControlArray(
+            self.id, self.joints, self.p.POSITION_CONTROL, targetPositions=list(self.joint_positions()),
+            forces=[self.max_force] * 6, positionGains=[1.0] * 6,
+        )
 
     def movep(self, pose, **kwargs) -> MotionResult:
         """IK to ``pose`` then ``movej``."""
@@ -209,6 +218,7 @@ class UR5:
             )
             step()
             if stop is not None and stop():
+                self.hold()
                 return MotionResult(True, steps=k, stopped=True)
         res = self.movej(self.solve_ik(end), speed=speed, max_steps=max(1, max_steps - n), stop=stop, step=step)
         res.steps += n
