@@ -246,6 +246,14 @@ def test_separating_piles_scene(variant):
             offset = np.array([0.05 * (i % 5) / 4 - 0.025, 0.05 * (i // 5) / 9 - 0.025, 0.005])
             _place(env, b, apply(target_pose, offset) if i < 20 else apply(other, offset))
         assert task.step_reward(env, goal) == pytest.approx(20 / 50)
+        # the oracle pushes the outside block farthest from the zone centre toward the centre
+        outside = task.blocks_outside(env, goal)
+        assert sorted(outside) == list(range(20, 50))
+        far = max(outside, key=lambda i: np.linalg.norm(env.pose(blocks[i])[0][:2] - target_pose[0][:2]))
+        env.step_simulation(1)  # (re-renders the oracle's view)
+        pick, place = task.oracle(env, np.random.default_rng(0))
+        assert np.allclose(place[0][:2], target_pose[0][:2])
+        assert np.linalg.norm(pick[0][:2] - env.pose(blocks[far])[0][:2]) < 0.012
     finally:
         env.close()
 

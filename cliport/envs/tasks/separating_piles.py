@@ -2,9 +2,9 @@
 color with a spatula; a second zone of another color is the distractor.
 
 Scoring is the 'zone' metric over the blocks against the target zone (one sample point per
-block), so the score is the fraction of blocks inside it. The oracle is the greedy expert of
-the task base with ``replace=True``: each push starts at the block farthest from the zone
-centre and heads for the centre (the push primitive stops 5 cm short of it).
+block), so the score is the fraction of blocks inside it. The oracle pushes the block farthest
+from the zone centre, among those not yet inside the zone, toward the centre (the push
+primitive stops 5 cm short of it).
 """
 from __future__ import annotations
 
@@ -13,7 +13,8 @@ import math
 import numpy as np
 
 from .. import assets
-from ..task import COLORS, SceneError, Task, box_points, yaw_pose, split_colors
+from ...geometry import pix_to_xyz
+from ..task import COLORS, SceneError, Task, apply, box_points, invert, split_colors, yaw_pose
 from . import register
 
 ZONE_SIZE = (0.15, 0.15, 0.0)
@@ -39,6 +40,10 @@ class SeparatingPiles(Task):
     min_zone_distance = 0.2
     #: draws of the second zone's pose before the scene is rebuilt (the original looped forever)
     zone_attempts = 100
+    #: ``True``: the oracle pushes the farthest block among those still outside the zone;
+    #: ``False``: the task base's oracle, as the original, which pushes the farthest block even
+    #: when it is already inside (so a few blocks just past an edge can be left there for good)
+    oracle_outside_only = True
 
     def reset(self, env, rng: np.random.Generator) -> None:
         names = split_colors(self.colors, self.mode)
@@ -76,3 +81,43 @@ class SeparatingPiles(Task):
             params=(object_points, [(target_pose, ZONE_SIZE)]), max_reward=1.0,
             lang_goal=self.template.format(block_color=block_color, square_color=target_color),
         )
+
+    def blocks_outside(self, env, goal) -> list[int]:
+        """Indices (into ``goal.objs``) of the blocks whose sample point is outside the zone."""
+        object_points, zones = goal.params
+        (zone_pose, zone_size), = zones
+        to_zone = invert(zone_pose)
+        out = []
+        for i, (body, _) in enumerate(goal.objs):
+            local = apply(to_zone, apply(env.pose(body), object_points[body]))
+            inside = (np.abs(local[0]) < zone_size[0] / 2) & (np.abs(local[1]) < zone_size[1] / 2) \
+                & (local[2] < self.zone_bounds[2, 1])
+            if not inside.all():
+                out.append(i)
+        return out
+
+    def oracle(self, env, rng: np.random.Generator):
+        """Push from a pixel of the visible block farthest from the zone centre (among the blocks
+        outside the zone) to the centre; ``None`` (and the goals cleared, as the task base does)
+        when every block left outside is hidden or out of view."""
+        if not self.oracle_outside_only or not self.goals:
+            return super().oracle(env, rng)
+        goal = self.goals[0]
+        zone_pose = goal.targets[0]
+        centre = np.asarray(zone_pose[0], dtype=np.float64)
+        outside = self.blocks_outside(env, goal)
+        if not outside:
+            return super().oracle(env, rng)
+        dists = [float(np.linalg.norm(env.pose(goal.objs[i][0])[0][:2] - centre[:2])) for i in outside]
+        _, hmap, mask = env.get_true_image()
+        for k in np.argsort(dists, kind="stable")[::-1]:
+            cells = np.flatnonzero(mask == goal.objs[outside[int(k)]][0])
+            if cells.size:
+                break
+        else:
+            self.goals = []
+            return None
+        pix = np.unravel_index(int(cells[rng.integers(cells.size)]), mask.shape)
+        identity = np.array([0.0, 0.0, 0.0, 1.0])
+        pick = np.asarray(pix_to_xyz(pix, hmap, self.bounds, self.pix_size), dtype=np.float64)
+        return (pick, identity), (centre.copy(), identity)
