@@ -45,6 +45,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from cliport.geometry import IMAGE_SHAPE, xyz_to_pix
+from cliport.io import atomic_write_bytes  # re-exported: the data package's writes use it
 
 __all__ = [
     "EPISODE_FORMAT",
@@ -136,31 +137,6 @@ def to_json(value: Any, where: str = "value") -> Any:
     if isinstance(value, (list, tuple)):
         return [to_json(v, f"{where}[{i}]") for i, v in enumerate(value)]
     raise TypeError(f"{where}: {type(value).__name__} has no JSON form")
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:  # pragma: no cover - platforms without directory fds
-        return
-    try:
-        os.fsync(fd)
-    except OSError:  # pragma: no cover
-        pass
-    finally:
-        os.close(fd)
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder, fsync, rename."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
 
 
 def atomic_write_json(path: str | os.PathLike, data: Any) -> None:
