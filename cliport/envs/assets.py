@@ -24,10 +24,11 @@ from __future__ import annotations
 import hashlib
 import math
 import os
-import tempfile
 import threading
 from pathlib import Path
 from typing import Callable, Mapping
+
+from cliport.io import atomic_write_bytes
 
 Builder = Callable[[], "dict[str, str | bytes]"]
 
@@ -96,21 +97,6 @@ def templates() -> list[str]:
     return sorted(_TEMPLATES)
 
 
-def _atomic_write(target: Path, data: bytes) -> None:
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, target)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _materialise(stem: str, files: Mapping[str, str | bytes]) -> str:
     """Write ``files`` into ``<cache>/<stem>-<hash>/`` (once) and return the first file's path."""
     if not files:
@@ -129,7 +115,7 @@ def _materialise(stem: str, files: Mapping[str, str | bytes]) -> str:
             raise ValueError(f"asset {stem!r}: file name {rel!r} must be relative")
         target = folder / rel
         if not target.exists() or target.read_bytes() != data:
-            _atomic_write(target, data)
+            atomic_write_bytes(target, data)
     first = str(folder / next(iter(blobs)))
     with _LOCK:
         _PATHS[key] = first
