@@ -230,8 +230,7 @@ def test_language_policy_trains_and_reloads(tmp_path, data_root):
     from cliport import data, envs
 
     run = tmp_path / "clip"
-    res = tr.train("cliport", TASK, 1, 1, run, overrides=TINY_CLIPORT, data_dir=data_root, progress=False,
-                   amp="bf16")
+    res = tr.train("cliport", TASK, 1, 1, run, overrides=TINY_CLIPORT, data_dir=data_root, progress=False)
     assert len(res.losses) == 1 and np.isfinite(res.losses[0]["total"])
     folder = run / "checkpoints" / "step-0000001"
     policy = cliport.load(folder)
