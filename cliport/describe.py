@@ -4,6 +4,8 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import tempfile
+from pathlib import Path
 
 import torch
 from torch import nn
@@ -21,6 +23,14 @@ def frozen_models(module: nn.Module) -> list[nn.Module]:
     return list(seen.values())
 
 
+def _typed_nodes(node):
+    if isinstance(node, dict):
+        if "type" in node:
+            yield node
+        for value in node.values():
+            yield from _typed_nodes(value)
+
+
 def parameter_counts(module: nn.Module) -> dict[str, int]:
     trainable = sum(p.numel() for p in module.parameters() if p.requires_grad)
     fixed = sum(p.numel() for p in module.parameters() if not p.requires_grad)
@@ -35,8 +45,16 @@ def describe(source, overrides=None) -> dict:
 
     spec = load_spec(source, overrides)
     resolved = cliport.validate(spec)
-    with torch.device("cpu"):
-        policy = cliport.create_policy(without_pretrained(spec))
+    with tempfile.TemporaryDirectory() as folder:
+        # A tokenizer has no parameters: counting uses a minimal vocabulary so that it needs no
+        # download, while the printed spec keeps the real one.
+        vocab = Path(folder) / "vocab.txt"
+        vocab.write_text("\n".join(["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]", "the", "a"]) + "\n")
+        offline = without_pretrained(spec)
+        for node in _typed_nodes(offline):
+            if node.get("type") == "distilbert":
+                node["tokenizer"] = str(vocab)
+        policy = cliport.create_policy(offline)
     counts = {name: parameter_counts(getattr(policy, name)) for name in ("pick", "place")}
     distinct_frozen = sum(p.numel() for m in frozen_models(policy) for p in m.parameters())
     counts["total"] = {
