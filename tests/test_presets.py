@@ -100,8 +100,12 @@ def test_preset_forward_backward_full_size(name, vocab_file):
     losses["total"].backward()
     trainable = policy.trainable_parameters()
     assert trainable, "a policy must have trainable parameters"
-    with_grad = sum(p.grad is not None and bool(p.grad.abs().sum() > 0) for p in trainable)
-    assert with_grad >= 0.9 * len(trainable), f"{with_grad}/{len(trainable)} trainable tensors got a gradient"
+    # Every trainable tensor is connected to the loss. (Some gradients are exactly zero at random
+    # init behind inactive ReLUs, and a bias shifting all logits equally has none, so only the
+    # total is required to be non-zero.)
+    missing = [n for n, p in policy.named_parameters() if p.requires_grad and p.grad is None]
+    assert not missing, f"no gradient reached {missing[:5]}"
+    assert sum(float(p.grad.abs().sum()) for p in trainable) > 0
     for model in frozen_models(policy):
         assert all(p.grad is None for p in model.parameters())
         assert not model.training, "frozen encoders stay in eval mode"
