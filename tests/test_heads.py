@@ -446,6 +446,81 @@ def test_rotator_head():
     assert out.heatmap.shape == (2, 8, h, w)
 
 
+# -- query_rotation: features (rotate the query features instead of the input) ----------------------------
+def test_query_window_holds_every_rotated_crop():
+    from cliport.heads.transport import query_window
+
+    for crop in (16, 32, 64, 128):
+        side = query_window(crop)
+        assert side % 16 == 0
+        # farthest bilinear tap of a rotated crop (corner at 45 degrees, plus one neighbour)
+        reach = (crop // 2) * math.sqrt(2) + 1
+        assert side // 2 - 1 >= reach and side - 16 < 2 * reach + 2
+
+
+@pytest.mark.parametrize("type_", ["transport", "transport_image_goal"])
+def test_rotating_identity_features_equals_rotating_the_input(type_):
+    # The identity FCN commutes with rotation, so both query modes must give the same kernels
+    # and the same logits; a real FCN does not (that is the approximation).
+    image = make_image(2, 160, 128)
+    goal = make_image(2, 160, 128, seed=5) if type_ == "transport_image_goal" else None
+    pivot = torch.tensor([[20, 30], [100, 90]])  # one pivot near the border: zeros outside
+    heads = {q: build(type_, streams=IDENTITY, kernel_dim=2, query_rotation=q).eval() for q in ("input", "features")}
+    with torch.no_grad():
+        k_in = heads["input"].query_kernels(heads["input"].query, image, pivot)
+        k_ft = heads["features"].query_kernels(heads["features"].query, image, pivot)
+        assert k_ft.shape == k_in.shape == (2 * 36, 2, 64, 64)
+        assert torch.allclose(k_ft, k_in, atol=1e-4)
+        assert torch.allclose(heads["features"](image, goal, pivot=pivot), heads["input"](image, goal, pivot=pivot),
+                              rtol=1e-4, atol=1e-3)
+    conv = {q: build(type_, kernel_dim=2, query_rotation=q).eval() for q in ("input", "features")}
+    with torch.no_grad():
+        a = conv["input"](image, goal, pivot=pivot)
+        b = conv["features"](image, goal, pivot=pivot)
+    assert a.shape == b.shape and not torch.allclose(a, b, atol=1e-3)
+
+
+def test_feature_rotation_trains_and_batches():
+    head = build("transport", kernel_dim=2, query_rotation="features")
+    image, pivot = make_image(3, 96, 64), pick_pixels(3, 96, 64)
+    together = head(image, INSTRUCTIONS, pivot=pivot)
+    for i in range(3):
+        alone = head(image[i:i + 1], INSTRUCTIONS[i:i + 1], pivot=pivot[i:i + 1])
+        assert torch.allclose(together[i:i + 1], alone, atol=1e-4, rtol=1e-4)
+    head.loss(image, INSTRUCTIONS, pick_pixels(3, 96, 64, seed=7), torch.zeros(3), pivot=pivot).backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in head.query.parameters())
+
+
+def test_feature_rotation_spec_switch():
+    resolved = HEADS.validate({"type": "transport"}, "place")
+    assert resolved["query_rotation"] == "input"
+    spec = cliport.validate(cliport.load_spec("cliport", ["place.query_rotation=features"]))
+    assert spec["place"]["query_rotation"] == "features"
+    with pytest.raises(SpecError) as err:
+        HEADS.validate({"type": "transport", "query_rotation": "features", "rotation": "kornia"}, "place")
+    assert err.value.path == "place.rotation"
+    with pytest.raises(SpecError, match="query_rotation"):
+        HEADS.validate({"type": "transport", "query_rotation": "output"}, "place")
+
+
+def test_unpadded_pick_switch():
+    image = make_image(2, 96, 64)
+    padded, unpadded = build("attention").eval(), build("attention", pad_to_square=False).eval()
+    unpadded.load_state_dict(padded.state_dict())
+    with torch.no_grad():
+        a, b = padded(image, INSTRUCTIONS[:2]), unpadded(image, INSTRUCTIONS[:2])
+        # the same FCN on the image alone: equal away from the side borders, different at them
+        direct = unpadded.fcn(image, INSTRUCTIONS[:2])
+    assert a.shape == b.shape == (2, 1, 96, 64)
+    assert torch.equal(b, direct)
+    assert torch.allclose(a[..., 4:-4], b[..., 4:-4], atol=1e-5)
+    assert not torch.allclose(a, b, atol=1e-3)
+    with pytest.raises(SpecError) as err:
+        HEADS.validate({"type": "attention", "pad_to_square": False, "n_rotations": 4}, "pick")
+    assert err.value.path == "pick.pad_to_square"
+    assert HEADS.validate({"type": "attention_image_goal", "pad_to_square": False}, "pick")["pad_to_square"] is False
+
+
 # -- specs -------------------------------------------------------------------------------------------------
 def test_crop_size_must_be_a_multiple_of_16():
     with pytest.raises(SpecError) as err:

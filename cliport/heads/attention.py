@@ -4,6 +4,10 @@ The raw ``[B, 6, H, W]`` image is zero-padded to a square (320x320 for 320x160: 
 side), optionally rotated ``n_rotations`` times about the padded centre (a batch dimension),
 passed through the FCN (1 output channel), rotated back and cropped to ``[B, R, H, W]``.
 With ``n_rotations == 1`` (every paper model) the no-op rotation is skipped.
+
+``pad_to_square: false`` (only with ``n_rotations == 1``) runs the FCN on the unpadded image:
+half the pixels for 320x160, and the logits then no longer see the original's zero columns, so
+the numerics differ from the paper's model. The default, ``true``, pads as the original.
 """
 from __future__ import annotations
 
@@ -45,18 +49,26 @@ class Attention(nn.Module):
         in_channels: Annotated[int, DERIVED] = 6,
         n_rotations: int = 1,
         output_fusion: Annotated[dict | None, Child("fusions")] = {"type": "add"},  # noqa: B006 - read only
+        pad_to_square: bool = True,
         loss_reduction: Reduction = "mean",
     ):
         super().__init__()
         if n_rotations < 1:
             raise ValueError(f"attention: n_rotations must be at least 1, got {n_rotations}")
+        if not pad_to_square and n_rotations > 1:
+            raise ValueError("attention: pad_to_square=False needs n_rotations=1 (rotations need the square padding)")
         self.n_rotations = n_rotations
+        self.pad_to_square = pad_to_square
         self.loss_reduction = loss_reduction
         self.fcn = build_fcn(streams, "fcn", in_channels=in_channels, out_channels=1, output_fusion=output_fusion)
 
     @classmethod
     def validate_spec(cls, node: dict, path: str) -> None:
         check_rotations(node, path)
+        if not node.get("pad_to_square", True) and node["n_rotations"] > 1:
+            raise SpecError(f"{path}.pad_to_square" if path else "pad_to_square",
+                            f"false needs n_rotations: 1 (rotations need the square padding), "
+                            f"got n_rotations: {node['n_rotations']}")
 
     def _input(self, image: torch.Tensor, goal) -> torch.Tensor:
         return image
@@ -70,19 +82,18 @@ class Attention(nn.Module):
             raise ValueError(f"attention: expected an image batch [B, C, H, W], got {tuple(image.shape)}")
         b, _, h, w = image.shape
         x = self._input(image, goal)
-        top, bottom, left, right = square_padding(h, w)
+        top, bottom, left, right = square_padding(h, w) if self.pad_to_square else (0, 0, 0, 0)
         x = nn.functional.pad(x, (left, right, top, bottom))
         r = self.n_rotations
         side = x.shape[-1]
         if r == 1:
-            logits = self.fcn(x, self._lang(goal))  # [B, 1, S, S]
-        else:
-            center = (side // 2, side // 2)  # the original's pivot: (padded H // 2, padded W // 2)
-            angles = rotation_angles(r, device=x.device)
-            x = rotate(x.repeat_interleave(r, dim=0), angles, center)  # row b*R + r
-            logits = self.fcn(x, self._lang(goal))  # [B*R, 1, S, S]
-            logits = rotate(logits, -angles, center)
-        logits = logits.reshape(b, r, side, side)
+            logits = self.fcn(x, self._lang(goal))  # [B, 1, S, S] (or [B, 1, H, W] unpadded)
+            return logits[:, :, top:top + h, left:left + w]
+        center = (side // 2, side // 2)  # the original's pivot: (padded H // 2, padded W // 2)
+        angles = rotation_angles(r, device=x.device)
+        x = rotate(x.repeat_interleave(r, dim=0), angles, center)  # row b*R + r
+        logits = self.fcn(x, self._lang(goal))  # [B*R, 1, S, S]
+        logits = rotate(logits, -angles, center).reshape(b, r, side, side)
         return logits[:, :, top:top + h, left:left + w]
 
     def loss_from_logits(self, logits: torch.Tensor, pixel: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
@@ -97,4 +108,5 @@ class Attention(nn.Module):
         return decode(self(image, goal, pivot))
 
     def extra_repr(self) -> str:
-        return f"n_rotations={self.n_rotations}, loss_reduction={self.loss_reduction!r}"
+        return (f"n_rotations={self.n_rotations}, pad_to_square={self.pad_to_square}, "
+                f"loss_reduction={self.loss_reduction!r}")

@@ -42,10 +42,11 @@ class AttentionImageGoal(Attention):
         in_channels: Annotated[int, DERIVED] = 6,
         n_rotations: int = 1,
         output_fusion: Annotated[dict | None, Child("fusions")] = None,
+        pad_to_square: bool = True,
         loss_reduction: Reduction = "mean",
     ):
         super().__init__(streams=streams, in_channels=in_channels, n_rotations=n_rotations,
-                         output_fusion=output_fusion, loss_reduction=loss_reduction)
+                         output_fusion=output_fusion, pad_to_square=pad_to_square, loss_reduction=loss_reduction)
 
     def _input(self, image, goal):
         # zero padding commutes with the element-wise product, so multiplying first is the same
@@ -71,11 +72,13 @@ class TransportImageGoal(Transport):
         correlation: Literal["direct", "fft"] = "direct",
         resample: Literal["exact", "original"] = "exact",
         rotation: Literal["exact", "kornia"] = "exact",
+        query_rotation: Literal["input", "features"] = "input",
         loss_reduction: Reduction = "mean",
     ):
         super().__init__(streams=streams, in_channels=in_channels, n_rotations=n_rotations, crop_size=crop_size,
                          kernel_dim=kernel_dim, output_fusion=output_fusion, correlation=correlation,
-                         resample=resample, rotation=rotation, loss_reduction=loss_reduction)
+                         resample=resample, rotation=rotation, query_rotation=query_rotation,
+                         loss_reduction=loss_reduction)
 
     def _build(self, streams, in_channels, output_fusion) -> None:
         super()._build(streams, in_channels, output_fusion)
@@ -85,5 +88,5 @@ class TransportImageGoal(Transport):
     def features(self, image, goal, pivot):
         goal = _goal_image(goal, image, "transport_image_goal")
         key = self.key(self.pad_image(image)) + self.goal_net(self.pad_image(goal))
-        kernels = self.query(self.crops(image, pivot)) + self.goal_net(self.crops(goal, pivot))
+        kernels = self.query_kernels(self.query, image, pivot) + self.query_kernels(self.goal_net, goal, pivot)
         return key, kernels

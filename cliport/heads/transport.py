@@ -10,10 +10,19 @@
 Switches for the original's numerics: ``resample: original`` (its one-pixel resize of the
 correlation) and ``rotation: kornia`` (its kornia 0.4.1 crop sampling, up to half a pixel off
 the pivot); the defaults are the exact versions.
+
+``query_rotation: features`` is a faster approximation that changes what the model computes:
+the query FCN runs once on an upright window around the pivot large enough to hold every
+rotated crop (``query_window(crop_size)``: 96 for 64), and its feature map is rotated and
+cropped R times instead of the input. The query costs one FCN pass on 96x96 instead of R
+passes on 64x64 (16x fewer pixels at R = 36). The FCNs are not rotation-equivariant, so the
+kernels differ from the paper's; the default, ``input``, rotates the input as the paper does.
 """
 from __future__ import annotations
 
 from typing import Annotated, Literal
+
+import math
 
 import torch
 from torch import nn
@@ -25,7 +34,14 @@ from cliport.heads.rotation import rotated_crops, rotation_angles
 from cliport.registry import DERIVED, HEADS, Child, SpecError
 from cliport.streams.fcn import build_fcn
 
-__all__ = ["Transport", "check_crop_size", "check_pivot"]
+__all__ = ["Transport", "check_crop_size", "check_pivot", "query_window"]
+
+
+def query_window(crop_size: int) -> int:
+    """Side of the upright window (a multiple of 16) that holds a ``crop_size`` crop centred on
+    its centre pixel at every rotation (the corners reach ``(crop_size / 2) * sqrt(2)``)."""
+    half = math.ceil((crop_size // 2 + 1) * math.sqrt(2))
+    return 16 * math.ceil(2 * half / 16)
 
 
 def check_crop_size(node: dict, path: str) -> None:
@@ -62,6 +78,7 @@ class Transport(nn.Module):
         correlation: Literal["direct", "fft"] = "direct",
         resample: Literal["exact", "original"] = "exact",
         rotation: Literal["exact", "kornia"] = "exact",
+        query_rotation: Literal["input", "features"] = "input",
         loss_reduction: Reduction = "mean",
     ):
         super().__init__()
@@ -75,6 +92,10 @@ class Transport(nn.Module):
         self.correlation = correlation
         self.resample = resample
         self.rotation = rotation
+        if query_rotation == "features" and rotation == "kornia":
+            raise ValueError("transport: rotation='kornia' reproduces the original's input rotation; "
+                             "it cannot be combined with query_rotation='features'")
+        self.query_rotation = query_rotation
         self.loss_reduction = loss_reduction
         self._build(streams, in_channels, output_fusion)
 
@@ -90,6 +111,10 @@ class Transport(nn.Module):
         check_crop_size(node, path)
         if node["kernel_dim"] < 1:
             raise SpecError(f"{path}.kernel_dim" if path else "kernel_dim", f"must be at least 1, got {node['kernel_dim']}")
+        if node.get("query_rotation") == "features" and node.get("rotation") == "kornia":
+            raise SpecError(f"{path}.rotation" if path else "rotation",
+                            "'kornia' reproduces the original's input rotation and needs query_rotation: input, "
+                            "got query_rotation: features")
 
     # -- pieces ----------------------------------------------------------------------------------
     def pad_image(self, image: torch.Tensor) -> torch.Tensor:
@@ -102,6 +127,22 @@ class Transport(nn.Module):
         kornia_pad = self.pad if self.rotation == "kornia" else None
         return rotated_crops(image, pivot, angles, self.crop_size, kornia_pad=kornia_pad)
 
+    def query_kernels(self, fcn: nn.Module, image: torch.Tensor, pivot: torch.Tensor, lang=None) -> torch.Tensor:
+        """The R query kernels ``[B*R, k, crop, crop]`` of ``fcn`` around each pivot (row ``b*R + r``).
+
+        ``input`` (the paper): ``fcn`` on each rotated crop. ``features``: ``fcn`` once on the
+        upright :func:`query_window` around the pivot, then its features rotated and cropped.
+        """
+        if self.query_rotation == "input":
+            return fcn(self.crops(image, pivot), lang)
+        side = query_window(self.crop_size)
+        upright = torch.zeros(1, device=image.device)
+        window = rotated_crops(image, pivot, upright, side)  # [B, C, side, side], pivot at side // 2
+        feats = fcn(window, lang)  # [B, k, side, side]
+        centre = torch.full((image.shape[0], 2), side // 2, device=image.device)
+        angles = rotation_angles(self.n_rotations, device=image.device)
+        return rotated_crops(feats, centre, angles, self.crop_size)
+
     def correlate(self, key: torch.Tensor, kernels: torch.Tensor, out_size) -> torch.Tensor:
         return transport_correlation(key, kernels, out_size, pad=self.pad, method=self.correlation,
                                      resample=self.resample)
@@ -109,7 +150,7 @@ class Transport(nn.Module):
     def features(self, image: torch.Tensor, goal, pivot: torch.Tensor):
         lang = goal if isinstance(goal, (list, tuple)) else None
         key = self.key(self.pad_image(image), lang)  # [B, k, H+c, W+c]
-        kernels = self.query(self.crops(image, pivot), lang)  # [B*R, k, c, c]
+        kernels = self.query_kernels(self.query, image, pivot, lang)  # [B*R, k, c, c]
         return key, kernels
 
     # -- interface -------------------------------------------------------------------------------
@@ -135,4 +176,5 @@ class Transport(nn.Module):
     def extra_repr(self) -> str:
         return (f"n_rotations={self.n_rotations}, crop_size={self.crop_size}, kernel_dim={self.kernel_dim}, "
                 f"correlation={self.correlation!r}, resample={self.resample!r}, rotation={self.rotation!r}, "
+                f"query_rotation={self.query_rotation!r}, "
                 f"loss_reduction={self.loss_reduction!r}")
