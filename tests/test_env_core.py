@@ -452,3 +452,48 @@ def test_push_moves_a_block_along_the_push(original):
             assert end[0] - start[0] > -0.005
     finally:
         env.close()
+
+
+def test_nearest_turn_keeps_joints_continuous_within_limits():
+    from cliport.envs.robot import JOINT_LIMIT, nearest_turn
+
+    ref = np.array([0.0, 3.0, -3.0, 6.0, -6.0, 0.1])
+    target = np.array([2 * math.pi, 3.0 - 2 * math.pi, -3.0 + 2 * math.pi, 6.0 - 2 * math.pi, -6.0 + 2 * math.pi, 0.1 + 3.0])
+    out = nearest_turn(target, ref)
+    # same angles modulo a turn, never farther than pi from the reference, always within limits
+    assert np.allclose(np.cos(out), np.cos(target)) and np.allclose(np.sin(out), np.sin(target))
+    assert np.all(np.abs(out - ref) <= math.pi + 1e-9) and np.all(np.abs(out) <= JOINT_LIMIT)
+    assert np.allclose(out[:5], ref[:5])
+    # near a limit the equivalent inside the limits wins even if it is the long way round
+    edge = nearest_turn(np.array([-2 * math.pi + 0.3]), np.array([2 * math.pi - 0.1]))
+    assert abs(edge[0]) <= JOINT_LIMIT and math.isclose(math.cos(edge[0]), math.cos(0.3))
+
+
+def test_pushes_in_every_direction_never_spin_the_wrist():
+    # an IK answer that crosses the wrist's wrap-around once sent the joint a whole turn round,
+    # sweeping the blade through the pile at 100 rad/s
+    env = CliportEnv(PushBlock)
+    try:
+        env.reset(seed=0)
+        joints = []
+        step = env.sim_step
+
+        def recording_step():
+            step()
+            joints.append(env.robot.joint_positions())
+
+        env.sim_step = recording_step
+        pushes = [((0.444, -0.097), (0.6, 0.381))]  # a separating-piles push that used to spin the wrist
+        for k in range(8):
+            a = math.radians(10 + 45 * k)
+            d = np.array([math.cos(a), math.sin(a)]) * 0.08
+            pushes.append((tuple(np.array([0.5, 0.0]) - d), tuple(np.array([0.5, 0.0]) + d)))
+        for start, end in pushes:
+            joints.clear()
+            _, _, _, _, info = env.step({"pick": [*start, 0.0, 0.0], "place": [*end, 0.0, 0.0]})
+            assert "failure" not in info, info.get("failure")
+            q = np.array(joints)
+            assert np.abs(np.diff(q, axis=0)).max() < 0.05, f"push {start} -> {end} jumps a joint"
+            env.reset(seed=0)
+    finally:
+        env.close()

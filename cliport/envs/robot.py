@@ -21,6 +21,20 @@ from . import assets as A
 PI = math.pi
 #: home joint angles (E.1)
 HOME_JOINTS = np.array([-1.0, -0.5, 0.5, -0.5, -0.5, 0.0]) * PI
+#: every UR5 joint turns in [-2 pi, 2 pi]
+JOINT_LIMIT = 2 * PI
+
+
+def nearest_turn(target: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """Per joint, the angle ``target + 2 pi k`` nearest ``reference`` within the joint limits.
+
+    IK answers are defined modulo a full turn; without this a wrist answer that crosses the
+    wrap-around sends the joint spinning a whole turn (a spatula blade swept through a pile at
+    100 rad/s flings the blocks out of the workspace).
+    """
+    out = reference + (np.asarray(target, dtype=np.float64) - reference + PI) % (2 * PI) - PI
+    out = np.where(out > JOINT_LIMIT, out - 2 * PI, out)
+    return np.where(out < -JOINT_LIMIT, out + 2 * PI, out)
 
 # (name, parent xyz, parent rpy, axis, link cylinder (radius, length, xyz, rpy), mass)
 _UR5 = [
@@ -145,7 +159,8 @@ class UR5:
         Damped least squares seeded at the home configuration (so the answer does not depend on
         the arm's current state and always lies on the home branch: shoulder left, elbow up,
         wrist down), refined once; each joint is then wrapped to within pi of its home angle.
-        With ``seed`` (a nearby solution, e.g. the previous waypoint's) one pass from it.
+        With ``seed`` (a nearby solution, e.g. the previous waypoint's) one pass from it, wrapped
+        to within pi of the seed, so that a path of waypoints never jumps a full turn.
         """
         pos = [float(x) for x in pose[0]]
         rot = [float(x) for x in pose[1]]
@@ -155,8 +170,8 @@ class UR5:
                 self.id, self.tip, targetPosition=pos, targetOrientation=rot, currentPositions=joints,
                 maxNumIterations=100, residualThreshold=1e-6,
             )[:6]
-        joints = np.array(joints, dtype=np.float64)
-        return HOME_JOINTS + (joints - HOME_JOINTS + PI) % (2 * PI) - PI
+        reference = HOME_JOINTS if seed is None else np.asarray(seed, dtype=np.float64)
+        return nearest_turn(np.array(joints, dtype=np.float64), reference)
 
     # -- motions -----------------------------------------------------------------------------
 
@@ -167,8 +182,8 @@ class UR5:
         ``stop()`` is checked after every step; a true value ends the motion early (``stopped``).
         ``step()`` advances the simulation one step (the environment's, so it can count steps).
         """
-        target = np.asarray(target, dtype=np.float64)
         step = step or self.p.stepSimulation
+        target = nearest_turn(target, self.joint_positions())  # never the long way round
         for n in range(1, max_steps + 1):
             current = self.joint_positions()
             diff = target - current
@@ -211,7 +226,8 @@ class UR5:
         command = None
         for k in range(1, n + 1):
             if command is None or k % ik_every == 0 or k == n:
-                command = self.solve_ik((p0 + (p1 - p0) * (k / n), end[1]), seed=command)
+                seed = self.joint_positions() if command is None else command  # continue from where the arm is
+                command = self.solve_ik((p0 + (p1 - p0) * (k / n), end[1]), seed=seed)
             self.p.setJointMotorControlArray(
                 self.id, self.joints, self.p.POSITION_CONTROL, targetPositions=list(command),
                 forces=[self.max_force] * 6, positionGains=[1.0] * 6,
