@@ -150,15 +150,27 @@ def run_one(args) -> dict:
         policy.eval()
         obs = batch["image"]
         lat = []
+        single_goal = goal[0] if isinstance(goal, list) or torch.is_tensor(goal) else None
+
+        def act():
+            return policy.act(obs, goal) if args.batch > 1 else policy.act(obs[0], single_goal)
+
         for it in range(args.warmup + args.iters):
             with autocast():
-                _, t = timed(lambda: policy.act(obs if args.batch > 1 else obs[0], goal if args.batch > 1 else
-                                                (goal[0] if isinstance(goal, list) else
-                                                 (goal[0] if torch.is_tensor(goal) else None))))
+                _, t = timed(act)
             if it >= args.warmup:
                 lat.append(t)
         med = statistics.median(lat)
         result.update({"seconds_per_act": med, "acts_per_second": args.batch / med})
+        if args.floor:
+            from torch.utils.flop_counter import FlopCounterMode
+
+            with FlopCounterMode(display=False) as counter, autocast():
+                act()
+            flops = counter.get_total_flops()
+            mm = matmul_throughput(device, dtype or torch.float32)
+            result.update({"flops_per_act": flops, "matmul_flops_per_second": mm,
+                           "floor_seconds": flops / mm, "multiple_of_floor": med / (flops / mm)})
     result["peak_memory_bytes"] = peak_memory_bytes(device)
     return result
 
@@ -174,7 +186,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--iters", type=int, default=5)
-    parser.add_argument("--floor", action="store_true", help="also count FLOPs and compare with matmul speed")
+    parser.add_argument("--floor", action="store_true", help="also count the FLOPs of an iteration (or an act) and compare with matmul speed")
     parser.add_argument("--set", action="append", help="dotted spec override (repeatable)")
     parser.add_argument("--one", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--preset", help=argparse.SUPPRESS)
@@ -194,7 +206,7 @@ def main() -> None:
                 cmd = [sys.executable, __file__, "--one", "--preset", preset, "--mode", mode, "--batch", str(batch),
                        "--dtype", args.dtype, "--device", args.device, "--threads", str(args.threads),
                        "--warmup", str(args.warmup), "--iters", str(args.iters)]
-                cmd += ["--channels-last"] * args.channels_last + ["--floor"] * (args.floor and mode == "train")
+                cmd += ["--channels-last"] * args.channels_last + ["--floor"] * args.floor
                 for item in args.set or []:
                     cmd += ["--set", item]
                 proc = subprocess.run(cmd, capture_output=True, text=True)
