@@ -134,6 +134,7 @@ def run_one(args) -> dict:
             "split_seconds": {k: round(v, 4) for k, v in med.items() if k != "iter"},
             "losses": [round(x, 6) for x in losses],
         })
+        result["peak_memory_bytes"] = peak_memory_bytes(device)  # before the FLOP count's extra pass
         if args.floor:
             from torch.utils.flop_counter import FlopCounterMode
 
@@ -162,6 +163,7 @@ def run_one(args) -> dict:
                 lat.append(t)
         med = statistics.median(lat)
         result.update({"seconds_per_act": med, "acts_per_second": args.batch / med})
+        result["peak_memory_bytes"] = peak_memory_bytes(device)
         if args.floor:
             from torch.utils.flop_counter import FlopCounterMode
 
@@ -171,7 +173,6 @@ def run_one(args) -> dict:
             mm = matmul_throughput(device, dtype or torch.float32)
             result.update({"flops_per_act": flops, "matmul_flops_per_second": mm,
                            "floor_seconds": flops / mm, "multiple_of_floor": med / (flops / mm)})
-    result["peak_memory_bytes"] = peak_memory_bytes(device)
     return result
 
 
