@@ -1,6 +1,8 @@
 """Simulator speed: one JSON line per task with seconds per reset, per oracle step (oracle
 query + pick-and-place + settle + observation), per observation render (three 640x480 cameras
-+ fusion), oracle episodes per minute, and the renderer used.
++ fusion), oracle episodes per minute, the renderer used, and the split of an episode's wall
+time into physics, camera rendering, heightmap fusion, the oracle's view and the rest, plus the
+time to encode and write one episode file.
 
 Each figure is given twice: wall-clock seconds and process CPU seconds (``cpu_*``, all threads
 of this process). On a machine shared with other work the CPU figures are the better estimate
@@ -14,9 +16,46 @@ import argparse
 import json
 import os
 import platform
+import tempfile
 import time
+from collections import defaultdict
 
 DEFAULT_TASKS = ("put-block-in-bowl-seen-colors", "stack-block-pyramid-seq-seen-colors", "towers-of-hanoi-seq-seen-colors")
+
+
+def _instrument(env) -> dict:
+    """Accumulate wall seconds per part (physics, camera rendering, heightmap fusion, the
+    oracle's own view) by wrapping the environment's entry points; returns the totals dict."""
+    from cliport.envs import heightmap
+
+    totals: dict[str, float] = defaultdict(float)
+
+    def timed(part, fn):
+        def wrapper(*a, **k):
+            start = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                totals[part] += time.perf_counter() - start
+        return wrapper
+
+    env.sim_step = timed("physics", env.sim_step)
+    env.render_cameras = timed("render", env.render_cameras)
+    env.get_true_image = timed("oracle_view", env.get_true_image)
+    heightmap.fused_heightmap = timed("fusion", heightmap.fused_heightmap)
+    return totals
+
+
+def _write_seconds(env, seed: int) -> tuple[float, int]:
+    """Seconds and bytes to encode and write one oracle episode as the dataset stores it."""
+    from cliport.data.demos import run_episode
+    from cliport.data.episode import write_episode
+
+    steps, meta = run_episode(env, seed)
+    with tempfile.TemporaryDirectory() as tmp:
+        start = time.perf_counter()
+        nbytes = write_episode(os.path.join(tmp, "episode.npz"), steps, meta)
+        return time.perf_counter() - start, nbytes
 
 
 def bench_task(task_id: str, episodes: int, renderer: str, seed0: int) -> dict:
@@ -25,6 +64,7 @@ def bench_task(task_id: str, episodes: int, renderer: str, seed0: int) -> dict:
     env = make(task_id, renderer=renderer)
     try:
         env.reset(seed=seed0 + 10_000)  # warm-up: asset generation, plugin, caches
+        parts = _instrument(env)
         reset_s, step_s, reset_c, step_c, steps, successes, sim_steps = [], [], [], [], 0, 0, 0
         t_all, c_all = time.perf_counter(), time.process_time()
         for i in range(episodes):
@@ -46,6 +86,9 @@ def bench_task(task_id: str, episodes: int, renderer: str, seed0: int) -> dict:
             sim_steps += info["sim_steps"]
             successes += info["score"] > 0.99
         total, total_c = time.perf_counter() - t_all, time.process_time() - c_all
+        split = {k: round(v / episodes, 4) for k, v in sorted(parts.items())}
+        split["other"] = round(total / episodes - sum(split.values()), 4)
+        write_s, write_bytes = _write_seconds(env, seed0 + 10_002)
         n_render = 5
         t0, c0 = time.perf_counter(), time.process_time()
         for _ in range(n_render):
@@ -67,6 +110,9 @@ def bench_task(task_id: str, episodes: int, renderer: str, seed0: int) -> dict:
             "s_per_render": round(render_s, 4),
             "s_per_oracle_view": round(oracle_view_s, 4),
             "oracle_episodes_per_min": round(60.0 * episodes / total, 2),
+            "split_s_per_episode": split,
+            "write_s_per_episode": round(write_s, 4),
+            "write_bytes_per_episode": write_bytes,
             "cpu_s_per_reset": mean(reset_c),
             "cpu_s_per_oracle_step": mean(step_c),
             "cpu_s_per_render": round(render_c, 4),

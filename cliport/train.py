@@ -282,7 +282,8 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
           data_dir: str | os.PathLike | None = None, seed: int = 0,
           save_steps: Sequence[int] | None = None, amp: str | None = None, workers: int = 0,
           device: str | None = None, progress: bool = True, log_every: int = 1,
-          resume_every: int | None = 1000, sampler=None, stop_after: int | None = None) -> TrainResult:
+          resume_every: int | None = 1000, sampler=None, stop_after: int | None = None,
+          channels_last: bool = False) -> TrainResult:
     """Train ``preset`` on ``task`` with ``demos`` demonstrations for ``steps`` iterations.
 
     ``batch_size`` is per process; with ``torchrun`` the global batch is ``world * batch_size``.
@@ -291,6 +292,8 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
     ``resume_every`` writes a rolling resume checkpoint (``RUN/resume/``, not evaluated) every
     that many steps, so an interrupted run loses at most that much work (None: off).
     ``stop_after`` stops (after checkpointing) at that step, to simulate an interruption.
+    ``channels_last`` keeps the convolution weights in channels-last memory format (see
+    ``bench/README.md`` for where it is faster); checkpoints are written contiguous either way.
     """
     import cliport
 
@@ -309,7 +312,8 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
     data_dir = Path(data_dir) if data_dir is not None else run_dir.parent / "data"
     run_args = {"preset": preset if isinstance(preset, str) else None, "task": task, "n_demos": int(demos),
                 "batch_size": int(global_batch), "seed": int(seed), "spec": spec, "steps": int(steps),
-                "data_dir": str(data_dir.resolve()), "amp": amp, "world_size": dist_info.world}
+                "data_dir": str(data_dir.resolve()), "amp": amp, "world_size": dist_info.world,
+                "channels_last": bool(channels_last)}
     _check_run_args(run_dir, run_args)
     checkpoint_steps = save_steps_for(steps, save_steps)
 
@@ -326,6 +330,8 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
         policy = build_policy(spec, seed)
         state = None
     policy.to(dev)
+    if channels_last:
+        policy.to(memory_format=torch.channels_last)
     policy.train()
     params = list(policy.trainable_parameters())
     # The original keeps one Adam for the attention (pick) parameters and one for the transport
@@ -453,6 +459,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume-every", type=int, default=1000,
                    help="steps between rolling resume checkpoints (0: off)")
     p.add_argument("--device", default=None)
+    p.add_argument("--channels-last", action="store_true",
+                   help="convolution weights in channels-last memory format (faster on some CPUs and GPUs)")
     p.add_argument("--log-every", type=int, default=1)
     p.add_argument("--no-progress", action="store_true")
     return p
@@ -464,7 +472,8 @@ def main(argv: list[str] | None = None) -> int:
                 overrides=_parse_sets(args.sets) or None, data_dir=args.data, seed=args.seed,
                 save_steps=args.save_steps, amp=None if args.amp == "none" else args.amp,
                 workers=args.workers, device=args.device, progress=not args.no_progress,
-                log_every=args.log_every, resume_every=args.resume_every or None)
+                log_every=args.log_every, resume_every=args.resume_every or None,
+                channels_last=args.channels_last)
     if int(os.environ.get("RANK", "0")) == 0:
         if res.resumed_from >= res.steps:
             print(f"{res.run_dir}: already trained for {res.steps} steps")

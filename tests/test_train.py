@@ -172,6 +172,26 @@ def test_resume_continues_exactly(tmp_path, data_root):
 
 
 @pytest.mark.slow
+def test_channels_last_trains_like_the_default_layout_and_resumes(tmp_path, data_root):
+    """Channels-last weights change only the memory layout: the same losses to float tolerance,
+    checkpoints that load in the default layout, and a resume that continues in channels-last."""
+    kw = dict(overrides=TINY_TRANSPORTER, data_dir=data_root, seed=4, save_steps=[1], progress=False)
+    plain = tr.train("transporter", TASK, 2, 2, tmp_path / "plain", **kw)
+    tr.train("transporter", TASK, 2, 2, tmp_path / "cl", stop_after=1, channels_last=True, **kw)
+    resumed = tr.train("transporter", TASK, 2, 2, tmp_path / "cl", channels_last=True, **kw)
+    assert resumed.resumed_from == 1
+    lines = (tmp_path / "cl" / "metrics.jsonl").read_text().splitlines()
+    got = [json.loads(line)["total"] for line in lines]
+    want = [r["total"] for r in plain.losses]
+    np.testing.assert_allclose(got, want, rtol=1e-4)
+    assert json.loads((tmp_path / "cl" / "run.json").read_text())["channels_last"] is True
+    a = _weights(tmp_path / "plain" / "checkpoints" / "step-0000002")
+    b = _weights(tmp_path / "cl" / "checkpoints" / "step-0000002")
+    assert a.keys() == b.keys() and all(b[k].is_contiguous() for k in b)
+    assert max(float((a[k] - b[k]).abs().max()) for k in a) < 1e-4
+
+
+@pytest.mark.slow
 def test_a_run_folder_refuses_other_settings(tmp_path, data_root):
     run = tmp_path / "r"
     tr.train("transporter", TASK, 1, 1, run, overrides=TINY_TRANSPORTER, data_dir=data_root, progress=False)
