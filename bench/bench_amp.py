@@ -12,13 +12,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+
+from _machine import device_name
 
 
 def run(args, amp: str | None, data: Path, out: Path) -> dict:
@@ -65,8 +66,7 @@ def main() -> None:
         data = args.data or Path(tmp) / "data"
         generate(args.task, "train", args.demos, data, progress=False)
         config = {"bench": "amp", "preset": args.preset, "task": args.task, "steps": args.steps, "batch": args.batch,
-                  "set": args.set or [], "device": torch.cuda.get_device_name() if args.device.startswith("cuda")
-                  else platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
+                  "set": args.set or [], "device": device_name(args.device), "threads": torch.get_num_threads(),
                   "torch": torch.__version__, "cliport": cliport.__version__}
         runs = [run(args, None, data, Path(tmp) / "fp32"), run(args, args.amp, data, Path(tmp) / args.amp)]
     for r in runs:

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import statistics
 import subprocess
@@ -21,13 +20,9 @@ import time
 
 import torch
 
+from _machine import device_name
+
 H, W = 320, 160
-
-
-def device_name(device: torch.device) -> str:
-    if device.type == "cuda":
-        return torch.cuda.get_device_name(device)
-    return platform.processor() or platform.machine()
 
 
 def matmul_throughput(device: torch.device, dtype: torch.dtype, n: int = 2048, reps: int = 10) -> float:
@@ -77,6 +72,10 @@ def run_one(args) -> dict:
     import cliport
     from cliport.specs import load_spec, without_pretrained
 
+    if args.retain_freed_memory:
+        from cliport.allocator import retain_freed_memory
+
+        retain_freed_memory()
     torch.manual_seed(0)
     device = torch.device(args.device)
     if device.type == "cpu":
@@ -106,6 +105,7 @@ def run_one(args) -> dict:
         "bench": "model", "mode": args.mode, "preset": args.preset, "batch": args.batch, "dtype": args.dtype,
         "channels_last": args.channels_last, "threads": torch.get_num_threads(), "device": device_name(device),
         "torch": torch.__version__, "cliport": cliport.__version__, "overrides": overrides,
+        "retain_freed_memory": args.retain_freed_memory,
     }
     if args.mode == "train":
         policy.train()
@@ -173,7 +173,39 @@ def run_one(args) -> dict:
             mm = matmul_throughput(device, dtype or torch.float32)
             result.update({"flops_per_act": flops, "matmul_flops_per_second": mm,
                            "floor_seconds": flops / mm, "multiple_of_floor": med / (flops / mm)})
+    if args.profile:
+        result["profile_top_ops"] = profile_ops(args.profile, device, lambda: one_pass(policy, batch, autocast, args))
     return result
+
+
+def one_pass(policy, batch, autocast, args) -> None:
+    """One more training iteration (forward and backward) or act(), for the profiler."""
+    if args.mode == "train":
+        with autocast():
+            loss = policy.loss(batch)["total"]
+        loss.backward()
+        return
+    goal = batch.get("goal")
+    with autocast():
+        if args.batch > 1:
+            policy.act(batch["image"], goal)
+        else:
+            policy.act(batch["image"][0], goal[0] if isinstance(goal, list) or torch.is_tensor(goal) else None)
+
+
+def profile_ops(top: int, device: torch.device, fn) -> list[dict]:
+    """The ``top`` operators by self time over one call of ``fn`` (torch.profiler)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+    with profile(activities=activities) as prof:
+        fn()
+        sync(device)
+    key = "self_device_time_total" if device.type == "cuda" else "self_cpu_time_total"
+    events = sorted(prof.key_averages(), key=lambda e: getattr(e, key), reverse=True)[:top]
+    total = sum(getattr(e, key) for e in prof.key_averages()) or 1.0
+    return [{"op": e.key, "self_s": round(getattr(e, key) / 1e6, 4), "share": round(getattr(e, key) / total, 4),
+             "calls": e.count} for e in events]
 
 
 def main() -> None:
@@ -189,6 +221,10 @@ def main() -> None:
     parser.add_argument("--iters", type=int, default=5)
     parser.add_argument("--floor", action="store_true", help="also count the FLOPs of an iteration (or an act) and compare with matmul speed")
     parser.add_argument("--set", action="append", help="dotted spec override (repeatable)")
+    parser.add_argument("--retain-freed-memory", action="store_true",
+                        help="as the cliport command does: glibc keeps freed blocks (cliport.allocator)")
+    parser.add_argument("--profile", type=int, default=0, metavar="K",
+                        help="also profile one more pass and report the K operators with the most self time")
     parser.add_argument("--one", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--preset", help=argparse.SUPPRESS)
     parser.add_argument("--mode", help=argparse.SUPPRESS)
@@ -208,6 +244,8 @@ def main() -> None:
                        "--dtype", args.dtype, "--device", args.device, "--threads", str(args.threads),
                        "--warmup", str(args.warmup), "--iters", str(args.iters)]
                 cmd += ["--channels-last"] * args.channels_last + ["--floor"] * args.floor
+                cmd += ["--profile", str(args.profile)] if args.profile else []
+                cmd += ["--retain-freed-memory"] * args.retain_freed_memory
                 for item in args.set or []:
                     cmd += ["--set", item]
                 proc = subprocess.run(cmd, capture_output=True, text=True)

@@ -51,7 +51,8 @@ def _write_seconds(env, seed: int) -> tuple[float, int]:
     from cliport.data.demos import run_episode
     from cliport.data.episode import write_episode
 
-    steps, meta = run_episode(env, seed)
+    steps, summary = run_episode(env, seed)
+    meta = {"task": env.task_id, "split": "train", "seed": seed, "renderer": summary["renderer"]}
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
         nbytes = write_episode(os.path.join(tmp, "episode.npz"), steps, meta)

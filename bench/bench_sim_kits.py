@@ -14,9 +14,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
+
+from _machine import cpu_name
 
 _OUT = sys.stdout
 
@@ -107,7 +108,7 @@ def main(argv=None) -> int:
         wall = sum(r["episode_s"] for r in rows)
         cpu = sum(r["episode_cpu_s"] for r in rows)
         emit(**{
-            "summary": task, "mode": mode, "renderer": renderer, "cpu": platform.processor() or platform.machine(),
+            "summary": task, "mode": mode, "renderer": renderer, "cpu": cpu_name(),
             "episodes": len(rows), "successes": sum(r["success"] for r in rows),
             "mean_score": round(sum(r["score"] for r in rows) / max(len(rows), 1), 4),
             "mean_steps": _mean(rows, "steps"),

@@ -14,8 +14,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import time
+
+from _machine import cpu_name
 
 DEFAULT_TASKS = (
     "packing-boxes-pairs-seen-colors", "packing-boxes-pairs-unseen-colors", "packing-boxes-pairs-full",
@@ -73,7 +74,7 @@ def main(argv=None) -> int:
         total_s = sum(r["episode_s"] for r in rows)
         n_steps = sum(r["steps"] for r in rows)
         print(json.dumps({
-            "summary": task, "mode": mode, "renderer": rows and env.renderer, "cpu": platform.processor() or platform.machine(),
+            "summary": task, "mode": mode, "renderer": rows and env.renderer, "cpu": cpu_name(),
             "episodes": len(rows), "successes": sum(r["success"] for r in rows),
             "mean_score": round(sum(r["score"] for r in rows) / max(len(rows), 1), 4),
             "mean_steps": round(n_steps / max(len(rows), 1), 2),

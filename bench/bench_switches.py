@@ -15,12 +15,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import statistics
 import time
 
 import numpy as np
 import torch
+
+from _machine import cpu_name
 
 DEFAULT_SWITCHES = ["place.query_rotation=features", "pick.pad_to_square=false"]
 
@@ -107,7 +108,7 @@ def main() -> None:
             "corr_mean": statistics.mean(i["corr"] for i in items),
             "argmax_agreement": sum(i["argmax_agrees"] for i in items) / len(items),
             "argmax_pixel_distance_mean": statistics.mean(i["argmax_pixel_distance"] for i in items),
-            "threads": torch.get_num_threads(), "device": platform.processor() or platform.machine(),
+            "threads": torch.get_num_threads(), "device": cpu_name(),
             "torch": torch.__version__, "cliport": cliport.__version__,
         }), flush=True)
 

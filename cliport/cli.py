@@ -3,7 +3,10 @@ imported only when called, so ``cliport describe`` never pays for PyBullet and v
 from __future__ import annotations
 
 import importlib
+import os
 import sys
+
+from cliport.allocator import ENV_OPT_OUT, retain_freed_memory
 
 # name -> ("module:function", one-line help). Each function takes argv (list[str]) and returns an exit code.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -36,6 +39,8 @@ def main(argv: list[str] | None = None) -> int:
     if name not in COMMANDS:
         print(f"cliport: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
+    if os.environ.get(ENV_OPT_OUT, "1") != "0":
+        retain_freed_memory()
     module_name, func_name = COMMANDS[name][0].split(":")
     func = getattr(importlib.import_module(module_name), func_name)
     return int(func(rest) or 0)

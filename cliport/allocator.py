@@ -1,0 +1,56 @@
+"""Keep freed memory in the process instead of handing it back to the OS (glibc only).
+
+glibc's ``malloc`` serves every block above its mmap threshold (at most 32 MiB) with a fresh
+``mmap`` and returns it with ``munmap`` when freed. The feature maps of these networks are tens
+to hundreds of MiB each (a 64-channel 320x320 float32 map at batch 4 is 105 MiB), so each
+forward and backward pass maps, zero-fills and unmaps gigabytes: on a 2-core CPU that page-fault
+work was a third of an ``act()`` at batch 1 and more than half at batch 4, and it made larger
+batches slower per sample (``bench/README.md`` has the figures).
+
+:func:`retain_freed_memory` tells glibc to serve large blocks from its heap and never trim it,
+so freed blocks are reused (the heap top is trimmed only above 2 GiB free). The resident set stays near its peak instead of shrinking between
+passes. The ``cliport`` command calls it (set ``CLIPORT_RETAIN_FREED_MEMORY=0`` to opt out);
+library users may call it themselves. It changes no numbers, only where memory comes from.
+"""
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import os
+import sys
+
+__all__ = ["retain_freed_memory", "ENV_OPT_OUT"]
+
+#: Set to ``0`` to keep glibc's default behaviour in the ``cliport`` command.
+ENV_OPT_OUT = "CLIPORT_RETAIN_FREED_MEMORY"
+
+# mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_MAX = -4
+_TRIM_THRESHOLD = 2**31 - 1  # the largest value mallopt takes: trim only above 2 GiB free at the top
+#: glibc reads these at start-up, so child processes (spawned workers) behave the same.
+_CHILD_ENV = {"MALLOC_MMAP_MAX_": "0", "MALLOC_TRIM_THRESHOLD_": str(_TRIM_THRESHOLD)}
+
+
+def retain_freed_memory(*, children: bool = True) -> bool:
+    """Serve large allocations from the heap and keep freed memory for reuse.
+
+    Returns True when glibc accepted the settings, False where there is no glibc (other
+    platforms, musl) and nothing was changed. With ``children`` the same settings are put in
+    ``os.environ`` so processes started from here (data and evaluation workers) inherit them.
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    name = ctypes.util.find_library("c") or "libc.so.6"
+    try:
+        libc = ctypes.CDLL(name)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    mallopt.restype = ctypes.c_int
+    ok = bool(mallopt(_M_MMAP_MAX, 0)) and bool(mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD))
+    if ok and children:
+        for key, value in _CHILD_ENV.items():
+            os.environ.setdefault(key, value)
+    return ok

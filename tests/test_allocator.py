@@ -1,0 +1,50 @@
+"""The glibc allocator setting of the ``cliport`` command: large blocks from the heap, kept for
+reuse. Checked in a fresh interpreter, since it changes the process it runs in."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from cliport import allocator
+
+PROBE = r"""
+import os, resource, sys
+import numpy as np
+if sys.argv[1] == "retain":
+    from cliport.allocator import retain_freed_memory
+    assert retain_freed_memory() is True
+    assert os.environ["MALLOC_MMAP_MAX_"] == "0"
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(20):
+    a = np.ones(64 << 20, dtype=np.uint8)  # 64 MiB, above glibc's largest mmap threshold
+    del a
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+def _faults(mode: str) -> int:
+    out = subprocess.run([sys.executable, "-c", PROBE, mode], capture_output=True, text=True, check=True)
+    return int(out.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc only")
+def test_retained_blocks_are_reused_instead_of_faulted_in_again():
+    default, retained = _faults("default"), _faults("retain")
+    # By default each of the 20 blocks is a fresh mapping whose pages fault in again; retained,
+    # the first block's pages are reused by the other 19.
+    assert retained * 4 < default, (default, retained)
+
+
+def test_the_command_applies_it_unless_opted_out(monkeypatch):
+    from cliport import cli
+
+    calls = []
+    monkeypatch.setattr(cli, "retain_freed_memory", lambda: calls.append(1) or True)
+    monkeypatch.setenv(allocator.ENV_OPT_OUT, "0")
+    assert cli.main(["tasks"]) == 0
+    assert calls == []
+    monkeypatch.delenv(allocator.ENV_OPT_OUT)
+    assert cli.main(["tasks"]) == 0
+    assert calls == [1]
