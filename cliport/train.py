@@ -394,7 +394,7 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
                 logger.log(step, {**record, "lr": LR})
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(pick=f"{record['pick']:.3f}", place=f"{record['place']:.3f}")
+                bar.set_postfix(pick=f"{record['pick']:.4g}", place=f"{record['place']:.4g}")  # mean losses are ~1e-4
             if step in checkpoint_steps:
                 _save(run_dir, step, policy, optimizer, scaler, dev, dist_info, amp)
                 result.checkpoints.append(step)
