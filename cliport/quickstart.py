@@ -17,8 +17,9 @@ __all__ = ["main", "QUICKSTART_OVERRIDES"]
 
 TASK = "put-block-in-bowl-seen-colors"
 
-#: Per preset: random-init encoders (no downloads) and a smaller place head so that training a
-#: few hundred iterations fits on two CPU cores.
+#: Per preset: random-init encoders (no downloads); with 12 place rotations (below) the default
+#: 12 iterations of both methods, their evaluation and the picture take about 6.5 minutes on two
+#: CPU cores.
 QUICKSTART_OVERRIDES = {
     "cliport": ["streams.semantic.vision.weights=null", "streams.semantic.text.weights=null"],
     "transporter": [],
