@@ -28,7 +28,7 @@ def run(args, amp: str | None, data: Path, out: Path) -> dict:
     start = time.perf_counter()
     res = train(args.preset, args.task, args.demos, args.steps, out, batch_size=args.batch, overrides=args.set or None,
                 data_dir=data, seed=args.seed, save_steps=[], amp=amp, device=args.device, progress=False,
-                resume_every=None)
+                resume_every=None, channels_last=args.channels_last)
     wall = time.perf_counter() - start
     return {"amp": amp or "fp32", "seconds_per_iteration": wall / args.steps,
             "losses": [{k: r[k] for k in ("pick", "place", "total")} for r in res.losses]}
@@ -54,7 +54,11 @@ def main() -> None:
     parser.add_argument("--data", type=Path, help="dataset root (default: a temporary folder)")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--channels-last", action="store_true")
     args = parser.parse_args()
+    from cliport.allocator import retain_freed_memory
+
+    retain_freed_memory()  # as the cliport command does
     if args.threads:
         torch.set_num_threads(args.threads)
 
@@ -66,7 +70,7 @@ def main() -> None:
         data = args.data or Path(tmp) / "data"
         generate(args.task, "train", args.demos, data, progress=False)
         config = {"bench": "amp", "preset": args.preset, "task": args.task, "steps": args.steps, "batch": args.batch,
-                  "set": args.set or [], "device": device_name(args.device), "threads": torch.get_num_threads(),
+                  "set": args.set or [], "channels_last": args.channels_last, "device": device_name(args.device), "threads": torch.get_num_threads(),
                   "torch": torch.__version__, "cliport": cliport.__version__}
         runs = [run(args, None, data, Path(tmp) / "fp32"), run(args, args.amp, data, Path(tmp) / args.amp)]
     for r in runs:
