@@ -7,9 +7,9 @@ forward and backward pass maps, zero-fills and unmaps gigabytes: on a 2-core CPU
 work was a third of an ``act()`` at batch 1 and more than half at batch 4, and it made larger
 batches slower per sample (``bench/README.md`` has the figures).
 
-:func:`retain_freed_memory` tells glibc to serve large blocks from its heap and never trim it,
-so freed blocks are reused (the heap top is trimmed only above 2 GiB free). The resident set stays near its peak instead of shrinking between
-passes. The ``cliport`` command calls it (set ``CLIPORT_RETAIN_FREED_MEMORY=0`` to opt out);
+:func:`retain_freed_memory` tells glibc to serve large blocks from its heap and to trim the heap
+only when more than 2 GiB at its top are free, so freed blocks are reused. The resident set
+stays near its peak instead of shrinking between passes. The ``cliport`` command calls it (set ``CLIPORT_RETAIN_FREED_MEMORY=0`` to opt out);
 library users may call it themselves. It changes no numbers, only where memory comes from.
 """
 from __future__ import annotations
