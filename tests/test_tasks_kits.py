@@ -286,6 +286,11 @@ def test_all_variants_are_registered():
 
     ids = set(list_tasks())
     assert set(KIT_TASKS + BUILTIN_TASKS + GOOGLE_TASKS + ["packing-shapes"]) <= ids
+    # The paper's name for packing-shapes is the same task.
+    from cliport.envs import get_task
+
+    assert "packing-unseen-shapes" in ids
+    assert get_task("packing-unseen-shapes") == get_task("packing-shapes")
 
 
 @pytest.mark.slow

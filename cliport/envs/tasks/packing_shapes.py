@@ -30,7 +30,8 @@ def shape_points(index: int, spacing: float = 0.02) -> np.ndarray:
     return box_points(dims, spacing) + centre[:, None]
 
 
-@register("packing-shapes")
+@register("packing-shapes")  # the original code's id
+@register("packing-unseen-shapes")  # the paper's name for the same task
 class PackingShapes(Task):
     """Options: ``n_objects`` (5), ``container_xy`` ((0.10, 0.15): range of the box's sides),
     ``zone_points`` ("mesh": the 2 cm grid over the shape's bounding box; "original": the
