@@ -107,7 +107,13 @@ def run_one(args) -> dict:
         "torch": torch.__version__, "cliport": cliport.__version__, "overrides": overrides,
         "retain_freed_memory": args.retain_freed_memory,
     }
+    def train_pass():
+        with autocast():
+            loss = policy.loss(batch)["total"]
+        loss.backward()
+
     if args.mode == "train":
+        one_pass = train_pass
         policy.train()
         split = {"pick_fwd": [], "pick_bwd": [], "place_fwd": [], "place_bwd": [], "step": [], "iter": []}
         losses = []
@@ -140,9 +146,7 @@ def run_one(args) -> dict:
 
             optimizer.zero_grad(set_to_none=True)
             with FlopCounterMode(display=False) as counter:
-                with autocast():
-                    loss = policy.loss(batch)["total"]
-                loss.backward()
+                one_pass()
             flops = counter.get_total_flops()
             mm = matmul_throughput(device, dtype or torch.float32)
             result.update({"flops_per_iter": flops, "matmul_flops_per_second": mm,
@@ -156,6 +160,10 @@ def run_one(args) -> dict:
         def act():
             return policy.act(obs, goal) if args.batch > 1 else policy.act(obs[0], single_goal)
 
+        def one_pass():
+            with autocast():
+                act()
+
         for it in range(args.warmup + args.iters):
             with autocast():
                 _, t = timed(act)
@@ -167,30 +175,15 @@ def run_one(args) -> dict:
         if args.floor:
             from torch.utils.flop_counter import FlopCounterMode
 
-            with FlopCounterMode(display=False) as counter, autocast():
-                act()
+            with FlopCounterMode(display=False) as counter:
+                one_pass()
             flops = counter.get_total_flops()
             mm = matmul_throughput(device, dtype or torch.float32)
             result.update({"flops_per_act": flops, "matmul_flops_per_second": mm,
                            "floor_seconds": flops / mm, "multiple_of_floor": med / (flops / mm)})
     if args.profile:
-        result["profile_top_ops"] = profile_ops(args.profile, device, lambda: one_pass(policy, batch, autocast, args))
+        result["profile_top_ops"] = profile_ops(args.profile, device, one_pass)
     return result
-
-
-def one_pass(policy, batch, autocast, args) -> None:
-    """One more training iteration (forward and backward) or act(), for the profiler."""
-    if args.mode == "train":
-        with autocast():
-            loss = policy.loss(batch)["total"]
-        loss.backward()
-        return
-    goal = batch.get("goal")
-    with autocast():
-        if args.batch > 1:
-            policy.act(batch["image"], goal)
-        else:
-            policy.act(batch["image"][0], goal[0] if isinstance(goal, list) or torch.is_tensor(goal) else None)
 
 
 def profile_ops(top: int, device: torch.device, fn) -> list[dict]:
