@@ -232,3 +232,71 @@ def test_resume_after_sigkill_of_parallel_run(tmp_path):
     assert not set(rep.attempted) & done_before
     _same(_arrays(folder), _arrays(clean.path))
     assert verify_dataset(folder).ok
+
+
+def _children(pid: int) -> list[int]:
+    """Live (not zombie) processes whose parent is ``pid``, from /proc."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2:].split()  # after "pid (comm) "
+        if int(fields[1]) == pid and fields[0] != "Z":
+            out.append(int(entry.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat[stat.rindex(")") + 2:].split()[0] != "Z"
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
+def test_workers_die_with_a_killed_parent(tmp_path):
+    script = (
+        "import sys; sys.path.insert(0, sys.argv[1]);"
+        "from test_data_fakeenv import fake_env_factory;"
+        "from cliport.data.demos import generate;"
+        "generate('fake-task', 'train', 60, sys.argv[2], workers=2, env_factory=fake_env_factory,"
+        " progress=False)"
+    )
+    run = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-c", script, str(Path(__file__).parent), str(run)],
+                            start_new_session=True, env={**os.environ, "FAKE_ENV_STEP_DELAY": "0.2"})
+    ep_dir = run / "fake-task-train" / "episodes"
+    workers: list[int] = []
+    try:
+        for _ in range(1200):  # poll (bounded) until both workers run and one episode is written
+            workers = [c for c in _children(proc.pid)
+                       if b"multiprocessing" in Path(f"/proc/{c}/cmdline").read_bytes()]
+            if len(workers) >= 2 and ep_dir.is_dir() and any(ep_dir.glob("seed-*.npz")):
+                break
+            if proc.poll() is not None:
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, "the run ended before it could be killed"
+        assert len(workers) >= 2, f"expected two workers, found {workers}"
+        os.kill(proc.pid, signal.SIGKILL)  # the parent only, as `kill -9 PID` does
+        proc.wait()
+        for _ in range(200):  # bounded: the workers must be gone within about 10 s
+            left = [w for w in workers if _alive(w)]
+            if not left:
+                break
+            time.sleep(0.05)
+        assert not left, f"worker processes {left} outlived their killed parent"
+    finally:
+        for w in workers:
+            if _alive(w):
+                os.kill(w, signal.SIGKILL)
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    rep = _gen(run, "train", 6, workers=1)  # the folder resumes cleanly afterwards
+    assert verify_dataset(rep.path).ok

@@ -24,7 +24,9 @@ import importlib
 import json
 import multiprocessing
 import os
+import signal
 import sys
+import threading
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,6 +57,7 @@ __all__ = [
     "episode_filename",
     "generate",
     "run_episode",
+    "exit_with_parent",
 ]
 
 GENERATOR_VERSION = 1
@@ -256,9 +259,45 @@ def run_episode(env, seed: int, *, cameras: bool = False, max_actions: int | Non
 # Worker side (each worker process builds its env once)
 
 _WORKER: dict[str, Any] = {}
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
-def _worker_init(task: str, split: str, factory: EnvFactory | str | None, env_options: dict, sys_path: list[str], own_process: bool = True) -> None:
+def exit_with_parent(parent_pid: int) -> None:
+    """End this worker process when its parent ``parent_pid`` ends, however the parent died.
+
+    A pool's workers otherwise outlive a parent killed with SIGKILL (they hold both ends of
+    their task queue, so they wait for work forever, and one may still be finishing an
+    episode). On Linux the kernel sends SIGKILL on the parent's death (``PR_SET_PDEATHSIG``);
+    elsewhere a daemon thread polls the parent id once a second.
+    """
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            armed = libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) == 0
+        except (OSError, AttributeError):
+            armed = False
+        if armed:
+            if os.getppid() != parent_pid:  # the parent died before the signal was armed
+                os._exit(1)
+            return
+
+    def watch() -> None:
+        stop = threading.Event()
+        while not stop.wait(1.0):
+            if os.getppid() != parent_pid:
+                os._exit(1)
+
+    if os.getppid() != parent_pid:
+        os._exit(1)
+    threading.Thread(target=watch, name="cliport-parent-watch", daemon=True).start()
+
+
+def _worker_init(task: str, split: str, factory: EnvFactory | str | None, env_options: dict, sys_path: list[str],
+                 own_process: bool = True, parent_pid: int | None = None) -> None:
+    if own_process and parent_pid is not None:
+        exit_with_parent(parent_pid)
     for p in sys_path:
         if p not in sys.path:
             sys.path.append(p)
@@ -604,7 +643,7 @@ def generate(
                         max_workers=workers,
                         mp_context=ctx,
                         initializer=_worker_init,
-                        initargs=(task, split, env_factory, env_options, sys_path),
+                        initargs=(task, split, env_factory, env_options, sys_path, True, os.getpid()),
                     ) as pool:
                         futures: dict[cf.Future, int] = {}
                         try:
