@@ -295,6 +295,175 @@ def test_align_rope_scene():
         env.close()
 
 
+# ---------------------------------------------------------------------------------------------
+# target outlines as the cameras see them (zones, the rope square)
+
+
+def _rotation(quat) -> np.ndarray:
+    x, y, z, w = (float(v) for v in quat)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def _visual_boxes(env, body):
+    """[(centre, rotation, size)] in the world of every visual box of ``body`` (its pose and the
+    sizes in its URDF: what the outline should cover)."""
+    pos, rot = env.pose(body)
+    r = _rotation(rot)
+    return [(pos + r @ np.asarray(s[5]), r @ _rotation(s[6]), np.asarray(s[3])) for s in env.client.getVisualShapeData(body)]
+
+
+def _top_points(boxes, step=0.001):
+    pts = []
+    for centre, r, size in boxes:
+        u = np.arange(-size[0] / 2 + step / 2, size[0] / 2, step)
+        v = np.arange(-size[1] / 2 + step / 2, size[1] / 2, step)
+        uu, vv = np.meshgrid(u, v)
+        local = np.stack([uu.ravel(), vv.ravel(), np.full(uu.size, size[2] / 2)])
+        pts.append((centre[:, None] + r @ local).T)
+    return np.concatenate(pts)
+
+
+def _camera_pixels(cam, pts):
+    """Distinct (row, column) pixels of ``cam`` onto which the world points project."""
+    p = (pts - np.asarray(cam.position)) @ cam.rotation_matrix()
+    fx, fy, cx, cy = cam.intrinsics
+    col = np.round(fx * p[:, 0] / p[:, 2] + cx - 0.5).astype(int)
+    row = np.round(fy * p[:, 1] / p[:, 2] + cy - 0.5).astype(int)
+    h, w = cam.image_size
+    ok = (p[:, 2] > 0) & (row >= 0) & (row < h) & (col >= 0) & (col < w)
+    return np.unique(np.stack([row[ok], col[ok]], 1), axis=0)
+
+
+def _heightmap_cells(boxes, shape=(320, 160)):
+    """Heightmap cells (rows along y, columns along x) whose centre lies inside a box's footprint."""
+    from cliport.geometry import BOUNDS, PIXEL_SIZE
+
+    r, c = np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij")
+    x = BOUNDS[0, 0] + (c + 0.5) * PIXEL_SIZE
+    y = BOUNDS[1, 0] + (r + 0.5) * PIXEL_SIZE
+    inside = np.zeros(shape, dtype=bool)
+    for centre, rot, size in boxes:
+        d = np.stack([x - centre[0], y - centre[1]], -1)
+        inside |= (np.abs(d @ rot[:2, 0]) < size[0] / 2) & (np.abs(d @ rot[:2, 1]) < size[1] / 2)
+    return inside
+
+
+def _outline_coverage(env, obs, body, rgb):
+    """Share of the outline's expected pixels that show it: per camera (segmentation), in the
+    oracle view (mask) and in the fused color map (cells nearer the outline's color than the
+    table's); the expected pixels come from the body's pose and visual box sizes."""
+    boxes = _visual_boxes(env, body)
+    pts = _top_points(boxes)
+    out = {}
+    for image, cam in zip(env.render_cameras(), env.cameras):
+        px = _camera_pixels(cam, pts)
+        assert len(px) > 200, f"{cam.name}: the outline projects onto only {len(px)} pixels"
+        out[cam.name] = float(np.mean(image["segmentation"][px[:, 0], px[:, 1]] == body))
+    cells = _heightmap_cells(boxes)
+    _, _, mask = env.get_true_image()
+    out["oracle"] = float(np.mean(mask[cells] == body))
+    cmap = obs["color"].astype(np.float64)
+    table = np.median(cmap.reshape(-1, 3), axis=0)
+    seen = cmap[cells]
+    near = np.linalg.norm(seen - 255 * np.asarray(rgb[:3]), axis=1) < np.linalg.norm(seen - table, axis=1)
+    out["fused"] = float(near.mean())
+    return out
+
+
+def _plate_top(env) -> float:
+    return max(c[2] + abs(r[2, 2]) * s[2] / 2 for c, r, s in _visual_boxes(env, env.workspace_id))
+
+
+@pytest.mark.parametrize("task_id", ["separating-piles-seen-colors", "align-rope"])
+def test_target_outlines_are_seen_by_every_camera(task_id):
+    """The outlines lie on the table plate and every camera, the oracle view and the fused color
+    map show them as solid lines (the original: 640-1272 pixels per camera)."""
+    env = make(task_id, "val", renderer="tiny")
+    try:
+        for seed in (1, 3):
+            obs, _ = env.reset(seed=seed)
+            outlines = env.obj_ids["fixed"]
+            assert len(outlines) == (2 if task_id.startswith("separating") else 1)
+            for body in outlines:
+                top = max(c[2] + abs(r[2, 2]) * s[2] / 2 for c, r, s in _visual_boxes(env, body))
+                assert top >= _plate_top(env) + 0.00025, f"the outline's top ({top}) is not above the table plate"
+                rgb = env.object_colors.get(body, assets.PURE_GREEN)
+                cover = _outline_coverage(env, obs, body, rgb)
+                for name in ("front", "left", "right", "oracle"):
+                    assert cover[name] >= 0.5, f"seed {seed} body {body}: {cover}"
+                assert cover["fused"] >= 0.8, f"seed {seed} body {body}: {cover}"
+    finally:
+        env.close()
+
+
+def test_outline_geometry_is_the_originals():
+    """Zone mesh: 0.12 m outer side, 6 mm lines (scored over 0.15 m); rope square: three 1 cm
+    sides of pure green, 1 mm tall, sides at y = -h and x = +-h, open side +y."""
+    env = make("separating-piles-seen-colors", "val", renderer="tiny")
+    try:
+        env.reset(seed=1)
+        zone = env.obj_ids["fixed"][0]
+        boxes = [(np.asarray(s[5]), np.asarray(s[3])) for s in env.client.getVisualShapeData(zone)]
+        assert len(boxes) == 4
+        lo = np.min([p[:2] - d[:2] / 2 for p, d in boxes], axis=0)
+        hi = np.max([p[:2] + d[:2] / 2 for p, d in boxes], axis=0)
+        assert np.allclose(hi - lo, 0.12) and np.allclose(sorted(min(d[:2]) for _, d in boxes), 0.006)
+        assert all(p[2] - d[2] / 2 == pytest.approx(0.0) and d[2] == pytest.approx(0.001) for p, d in boxes)
+        assert env.task.goals[0].params[1][0][1][:2] == pytest.approx((0.15, 0.15))
+    finally:
+        env.close()
+    env = make("align-rope", "val", renderer="tiny")
+    try:
+        env.reset(seed=1)
+        square, = env.obj_ids["fixed"]
+        shapes = env.client.getVisualShapeData(square)
+        h = LENGTH / 2 - 0.005
+        sides = sorted((tuple(np.round(s[5], 6)), tuple(np.round(s[3], 6))) for s in shapes)
+        assert sides == sorted([
+            ((0.0, round(-h, 6), 0.0), (round(LENGTH, 6), 0.01, 0.001)),
+            ((round(h, 6), 0.0, 0.0), (0.01, round(LENGTH, 6), 0.001)),
+            ((round(-h, 6), 0.0, 0.0), (0.01, round(LENGTH, 6), 0.001)),
+        ])
+        assert all(np.allclose(s[7], (0, 1, 0, 1)) for s in shapes)
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_rope_square_open_side_between_the_tips(seed):
+    """In the observation, the square's closed side runs between corners c2 and c3 (the "back"
+    corners of the instructions) and the gap between the tips c0 and c1 is open."""
+    from cliport.geometry import BOUNDS, PIXEL_SIZE
+
+    env = make("align-rope", "val", renderer="tiny")
+    try:
+        obs, _ = env.reset(seed=seed)
+        square, = env.obj_ids["fixed"]
+        pose = env.pose(square)
+        corners = apply(pose, square_corners().T).T
+        cmap = obs["color"].astype(np.int32)
+
+        def green_share(a, b):
+            pts = a[None] + np.linspace(0.1, 0.9, 30)[:, None] * (b - a)[None]
+            cols = ((pts[:, 0] - BOUNDS[0, 0]) / PIXEL_SIZE).astype(int)
+            rows = ((pts[:, 1] - BOUNDS[1, 0]) / PIXEL_SIZE).astype(int)
+            c = cmap[rows, cols]
+            return float(np.mean((c[:, 1] > 150) & (c[:, 0] < 60) & (c[:, 2] < 60)))
+
+        # the side lines are drawn 5 mm inside the corners: sample along them
+        inset = apply(pose, (square_corners(LENGTH - 0.01)).T).T
+        assert green_share(inset[2], inset[3]) > 0.8  # back side, closed
+        assert green_share(inset[0], inset[2]) > 0.8 and green_share(inset[1], inset[3]) > 0.8
+        assert green_share(inset[0], inset[1]) < 0.2  # front: open between the tips
+        assert np.allclose(corners[:, 2], pose[0][2] + 0.001)
+    finally:
+        env.close()
+
+
 @pytest.mark.parametrize("task_id", ["packing-boxes-pairs-seen-colors", "separating-piles-full", "align-rope"])
 def test_same_seed_same_scene(task_id):
     env = make(task_id)

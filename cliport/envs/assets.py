@@ -405,14 +405,24 @@ for _i in range(3):
     register(f"hanoi-disk{_i}")(lambda _i=_i: _hanoi_disk(_i))
 
 
+#: the separating-piles / sweeping-piles zone outline as the original's zone mesh draws it:
+#: 0.12 m outer side, 6 mm lines, 1 mm tall from z = 0 (the tasks score a larger square)
+ZONE_OUTLINE_SIDE, ZONE_LINE_WIDTH = 0.12, 0.006
+#: height of the visual-only target outlines (zones, the rope square): their top faces must
+#: stay clear of the workspace plate's top (0.2 mm) or the cameras cannot see them
+OUTLINE_HEIGHT = 0.001
+#: the original's outline color (zone.urdf, square-template.urdf): pure green
+PURE_GREEN = (0.0, 1.0, 0.0, 1.0)
+
+
 @register("zone")
 def _zone():
-    """Visual-only 0.15 m square outline (green), like the original zone mesh."""
-    return {"zone.urdf": _zone_text(0.15, 0.15)}
+    """Visual-only 0.12 m square outline with 6 mm lines, 1 mm tall on z = 0 (the original's
+    zone mesh); pure green unless a task recolors it."""
+    return {"zone.urdf": _zone_text(ZONE_OUTLINE_SIDE, ZONE_OUTLINE_SIDE)}
 
 
-def _zone_text(sx: float, sy: float) -> str:
-    w, h = 0.004, 0.0001
+def _zone_text(sx: float, sy: float, w: float = ZONE_LINE_WIDTH, h: float = OUTLINE_HEIGHT) -> str:
     parts = []
     for size, xyz in (
         ((sx, w, h), (0, sy / 2 - w / 2, h / 2)),
@@ -420,7 +430,7 @@ def _zone_text(sx: float, sy: float) -> str:
         ((w, sy, h), (sx / 2 - w / 2, 0, h / 2)),
         ((w, sy, h), (-sx / 2 + w / 2, 0, h / 2)),
     ):
-        parts.append(visual(box_geometry(size), xyz, rgba=GREEN))
+        parts.append(visual(box_geometry(size), xyz, rgba=PURE_GREEN))
     return single_link("zone", parts, mass=0.0, inertia=(0, 0, 0))
 
 
@@ -482,6 +492,8 @@ register_template(
 """,
 )
 
+# The align-rope square (the original's square-template): three 1 cm sides, 1 mm tall and
+# centred on z = 0, at y = -HALF1 and x = +-HALF0; the open side faces +y.
 register_template(
     "square",
     """<?xml version="1.0"?>
@@ -489,12 +501,12 @@ register_template(
   <link name="base">
     <inertial><origin xyz="0 0 0" rpy="0 0 0"/><mass value="0"/>
       <inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/></inertial>
-    <visual><origin xyz="0 {HALF1} 0" rpy="0 0 0"/><geometry><box size="{DIM0} 0.01 0.0001"/></geometry>
-      <material name="green"><color rgba="0.34901961 0.6627451 0.30980392 1"/></material></visual>
-    <visual><origin xyz="{HALF0} 0 0" rpy="0 0 0"/><geometry><box size="0.01 {DIM1} 0.0001"/></geometry>
-      <material name="green"><color rgba="0.34901961 0.6627451 0.30980392 1"/></material></visual>
-    <visual><origin xyz="-{HALF0} 0 0" rpy="0 0 0"/><geometry><box size="0.01 {DIM1} 0.0001"/></geometry>
-      <material name="green"><color rgba="0.34901961 0.6627451 0.30980392 1"/></material></visual>
+    <visual><origin xyz="0 -{HALF1} 0" rpy="0 0 0"/><geometry><box size="{DIM0} 0.01 0.001"/></geometry>
+      <material name="green"><color rgba="0 1 0 1"/></material></visual>
+    <visual><origin xyz="{HALF0} 0 0" rpy="0 0 0"/><geometry><box size="0.01 {DIM1} 0.001"/></geometry>
+      <material name="green"><color rgba="0 1 0 1"/></material></visual>
+    <visual><origin xyz="-{HALF0} 0 0" rpy="0 0 0"/><geometry><box size="0.01 {DIM1} 0.001"/></geometry>
+      <material name="green"><color rgba="0 1 0 1"/></material></visual>
   </link>
 </robot>
 """,
@@ -507,14 +519,14 @@ register_template(
   <link name="base">
     <inertial><origin xyz="0 0 0" rpy="0 0 0"/><mass value="0"/>
       <inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/></inertial>
-    <visual><origin xyz="0 {EDGE1} 0.00005" rpy="0 0 0"/><geometry><box size="{DIM0} 0.004 0.0001"/></geometry>
-      <material name="green"><color rgba="0.34901961 0.6627451 0.30980392 1"/></material></visual>
-    <visual><origin xyz="0 -{EDGE1} 0.00005" rpy="0 0 0"/><geometry><box size="{DIM0} 0.004 0.0001"/></geometry>
-      <material name="green"><color rgba="0.34901961 0.6627451 0.30980392 1"/></material></visual>
-    <visual><origin xyz="{EDGE0} 0 0.00005" rpy="0 0 0"/><geometry><box size="0.004 {DIM1} 0.0001"/></geometry>
-      <material name="green"><color rgba="0.34901961 0.6627451 0.30980392 1"/></material></visual>
-    <visual><origin xyz="-{EDGE0} 0 0.00005" rpy="0 0 0"/><geometry><box size="0.004 {DIM1} 0.0001"/></geometry>
-      <material name="green"><color rgba="0.34901961 0.6627451 0.30980392 1"/></material></visual>
+    <visual><origin xyz="0 {EDGE1} 0.0005" rpy="0 0 0"/><geometry><box size="{DIM0} 0.006 0.001"/></geometry>
+      <material name="green"><color rgba="0 1 0 1"/></material></visual>
+    <visual><origin xyz="0 -{EDGE1} 0.0005" rpy="0 0 0"/><geometry><box size="{DIM0} 0.006 0.001"/></geometry>
+      <material name="green"><color rgba="0 1 0 1"/></material></visual>
+    <visual><origin xyz="{EDGE0} 0 0.0005" rpy="0 0 0"/><geometry><box size="0.006 {DIM1} 0.001"/></geometry>
+      <material name="green"><color rgba="0 1 0 1"/></material></visual>
+    <visual><origin xyz="-{EDGE0} 0 0.0005" rpy="0 0 0"/><geometry><box size="0.006 {DIM1} 0.001"/></geometry>
+      <material name="green"><color rgba="0 1 0 1"/></material></visual>
   </link>
 </robot>
 """,
@@ -522,5 +534,6 @@ register_template(
 
 
 def zone(size_x: float, size_y: float) -> str:
-    """Path of a visual-only green square outline of the given size (for zone tasks)."""
-    return fill_template("zone-sized", DIM=(size_x, size_y), EDGE=(size_x / 2 - 0.002, size_y / 2 - 0.002))
+    """Path of a visual-only green square outline of the given outer size (6 mm lines, 1 mm
+    tall on z = 0, like the ``zone`` asset)."""
+    return fill_template("zone-sized", DIM=(size_x, size_y), EDGE=(size_x / 2 - 0.003, size_y / 2 - 0.003))
