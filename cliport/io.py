@@ -1,8 +1,10 @@
 """Saving and loading policies (safetensors weights + the resolved spec as JSON) and atomic writes."""
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import sys
 import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -133,3 +135,48 @@ def load(directory: str | os.PathLike, device: "str | torch.device" = "cpu", ove
             f"(missing {result.missing_keys[:5]}, unexpected {result.unexpected_keys[:5]})"
         )
     return policy.to(device)
+
+
+@contextlib.contextmanager
+def quiet_native_output(fds: tuple[int, ...] = (1, 2)):
+    """Send what native code prints to the file descriptors ``fds`` (stdout and stderr) to the
+    null device inside the block; Python's own streams are flushed first.
+
+    PyBullet and its EGL plugin print banners with C ``printf`` (some to a buffered stdout, so
+    they would surface later, in the middle of a progress bar); C buffers are flushed into the
+    null device before the descriptors are restored. Exceptions pass through unchanged.
+    """
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (AttributeError, OSError, ValueError):
+            pass
+    saved = []
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+    except OSError:
+        yield
+        return
+    try:
+        for fd in fds:
+            try:
+                saved.append((fd, os.dup(fd)))
+            except OSError:  # not open in this process
+                continue
+            os.dup2(devnull, fd)
+        yield
+    finally:
+        _flush_c_stdio()
+        for fd, copy in saved:
+            os.dup2(copy, fd)
+            os.close(copy)
+        os.close(devnull)
+
+
+def _flush_c_stdio() -> None:
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):  # no C library to flush (the descriptors are still restored)
+        pass

@@ -10,9 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-import os
 import pkgutil
-import sys
 from typing import Any
 
 import gymnasium as gym
@@ -44,21 +42,12 @@ _EGL_DEFERRED: list = []
 
 @contextlib.contextmanager
 def _quiet_stdout():
-    """Silence C-level prints (the EGL plugin announces itself on stdout)."""
-    try:
-        fd = sys.stdout.fileno()
-    except (AttributeError, OSError, ValueError):
+    """Silence C-level prints on stdout and stderr (PyBullet and its EGL plugin announce
+    themselves there, in the middle of progress bars)."""
+    from ..io import quiet_native_output
+
+    with quiet_native_output():
         yield
-        return
-    sys.stdout.flush()
-    saved = os.dup(fd)
-    try:
-        with open(os.devnull, "w") as devnull:
-            os.dup2(devnull.fileno(), fd)
-            yield
-    finally:
-        os.dup2(saved, fd)
-        os.close(saved)
 
 
 def pose_to_action(pose0, pose1) -> dict[str, np.ndarray]:
@@ -137,7 +126,8 @@ class CliportEnv(gym.Env):
                 "place": spaces.Box(ACTION_LOW, ACTION_HIGH, dtype=np.float32),
             }
         )
-        self.client = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
+        with _quiet_stdout():  # "argv[0]="
+            self.client = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
         self.renderer, self._render_flag = self._load_renderer(renderer)
         self.robot: UR5 | None = None
         self.ee = None
@@ -164,6 +154,9 @@ class CliportEnv(gym.Env):
             if loader is not None:
                 with _quiet_stdout():
                     plugin = self.client.loadPlugin(loader.get_filename(), "_eglRendererPlugin")
+                    if plugin is not None and plugin >= 0:  # the first two renders print the GL vendor
+                        for _ in range(2):
+                            self.client.getCameraImage(1, 1, renderer=pybullet.ER_BULLET_HARDWARE_OPENGL)
             if plugin is not None and plugin >= 0:
                 _EGL_OPEN.add(id(self))
                 return "egl", pybullet.ER_BULLET_HARDWARE_OPENGL
@@ -466,7 +459,8 @@ class CliportEnv(gym.Env):
 
 def _disconnect(client) -> None:
     try:
-        client.disconnect()
+        with _quiet_stdout():  # "Destroy EGL OpenGL window."
+            client.disconnect()
     except Exception:
         pass
 
