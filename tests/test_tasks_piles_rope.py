@@ -464,6 +464,39 @@ def test_rope_square_open_side_between_the_tips(seed):
         env.close()
 
 
+def test_spatula_is_the_originals_and_scrapes_the_table():
+    """Blade 5 cm across the push, 11 cm tall, 5 mm lip whose bottom is 1 cm below the IK target:
+    at the push height (5 mm) the lip touches the table, so no block passes under it."""
+    from cliport.envs.primitives import Push
+
+    env = make("separating-piles-seen-colors", renderer="tiny")
+    try:
+        env.reset(seed=0)
+        robot = env.robot
+        shapes = env.client.getCollisionShapeData(robot.id, robot.tip)
+        boxes = [(np.asarray(s[5]), np.asarray(s[3])) for s in shapes]
+        # the tip frame's z points up toward the flange, x along the push
+        bottom = min(p[2] - d[2] / 2 for p, d in boxes)
+        top = max(p[2] + d[2] / 2 for p, d in boxes)
+        assert bottom == pytest.approx(-0.01) and top - bottom == pytest.approx(0.115)
+        assert all(d[0] == pytest.approx(0.005) and d[1] == pytest.approx(0.05) for _, d in boxes)
+        # lowered to the push height over empty table, the lip presses on the table plane
+        yaw = math.pi / 3
+        rot = np.array([0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)])
+        push = Push()
+        res = robot.movep((np.array([0.35, 0.35, 0.3]), rot), speed=0.01, step=env.sim_step, max_steps=4000)
+        assert res.ok
+        res = robot.move_line((np.array([0.35, 0.35, 0.3]), rot), (np.array([0.35, 0.35, push.z]), rot),
+                              step_length=0.004, ik_every=2, step=env.sim_step, max_steps=4000)
+        assert res.ok, res.reason
+        contacts = env.client.getContactPoints(bodyA=robot.id, bodyB=env.plane_id, linkIndexA=robot.tip)
+        assert contacts, "the spatula does not touch the table at the push height"
+        tip_z = env.client.getLinkState(robot.id, robot.tip)[0][2]
+        assert tip_z + bottom <= 0.0  # the lip's bottom at or below the table top: no gap under it
+    finally:
+        env.close()
+
+
 @pytest.mark.parametrize("task_id", ["packing-boxes-pairs-seen-colors", "separating-piles-full", "align-rope"])
 def test_same_seed_same_scene(task_id):
     env = make(task_id)

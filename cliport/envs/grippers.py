@@ -14,8 +14,18 @@ from .robot import ur5_urdf
 PI = math.pi
 SUCTION_LENGTH = 0.10  # flange to the suction tip
 SUCTION_TIP_RADIUS = 0.003
-SPATULA_LENGTH = 0.12
-SPATULA_BLADE = (0.005, 0.10, 0.04)  # thickness (push direction), width, height
+SPATULA_LENGTH = 0.12  # flange to the tip (the IK target)
+#: the original's spatula: a blade 5 mm thick along the push, 5 cm wide across it and 11 cm
+#: tall, ending in a 5 mm lip of the same section whose bottom is 1 cm below the IK target, so
+#: that at the push height (5 mm) it scrapes the table
+SPATULA_BLADE = (0.005, 0.05, 0.11)  # thickness (push direction), width, height
+SPATULA_LIP = (0.005, 0.05, 0.005)
+SPATULA_BOTTOM = -0.01  # the lip's bottom face, along the tip frame's z (up toward the flange)
+#: the blade's contact stiffness (N/m) and damping (N s/m). The original's spatula was a separate
+#: body held to the arm by a constraint, which gave way when the lip met the table; our tool is
+#: part of the arm, so the blade's contacts are made this soft instead: pressed 4 mm into the
+#: table at the push height it pushes back with about 8 N, and the arm still reaches its targets
+SPATULA_CONTACT = (2000.0, 40.0)
 
 
 def _fixed(name, parent, child, xyz=(0, 0, 0), rpy=(0, 0, 0)) -> str:
@@ -49,19 +59,26 @@ def _suction_links():
 
 
 def _spatula_links():
-    grey = (0.55, 0.55, 0.58, 1.0)
+    grey, light = (0.55, 0.55, 0.58, 1.0), (0.8, 0.8, 0.8, 1.0)
+    lip_z = SPATULA_BOTTOM + SPATULA_LIP[2] / 2
+    blade_z = SPATULA_BOTTOM + SPATULA_LIP[2] + SPATULA_BLADE[2] / 2
+    blade_top = SPATULA_BOTTOM + SPATULA_LIP[2] + SPATULA_BLADE[2]
+    shaft = SPATULA_LENGTH - blade_top
     body = A.link(
         "spatula_body",
         A.inertial(0.05, (2e-5, 2e-5, 1e-5)),
-        A.visual(A.cylinder_geometry(0.008, SPATULA_LENGTH - SPATULA_BLADE[2]), (0, 0, (SPATULA_LENGTH - SPATULA_BLADE[2]) / 2), rgba=grey),
+        A.visual(A.cylinder_geometry(0.008, shaft), (0, 0, shaft / 2), rgba=grey),
     )
-    blade = A.box_geometry(SPATULA_BLADE)
+    blade, lip = A.box_geometry(SPATULA_BLADE), A.box_geometry(SPATULA_LIP)
     tip = A.link(
         "tip",
         A.inertial(0.02, (1e-5, 1e-5, 1e-5)),
-        A.visual(blade, (0, 0, SPATULA_BLADE[2] / 2), rgba=grey),
-        A.collision(blade, (0, 0, SPATULA_BLADE[2] / 2)),
-        A.contact(0.5),
+        A.visual(blade, (0, 0, blade_z), rgba=light),
+        A.collision(blade, (0, 0, blade_z)),
+        A.visual(lip, (0, 0, lip_z), rgba=light),
+        A.collision(lip, (0, 0, lip_z)),
+        A.contact(0.5)[: -len("</contact>")]
+        + f'<stiffness value="{A._f(SPATULA_CONTACT[0])}"/><damping value="{A._f(SPATULA_CONTACT[1])}"/></contact>',
     )
     joints = [
         _fixed("spatula_body_joint", "tool0", "spatula_body"),
