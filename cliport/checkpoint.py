@@ -38,6 +38,9 @@ __all__ = [
     "resolve",
     "verify",
     "save_checkpoint",
+    "strip_optimizer",
+    "has_optimizer",
+    "OPTIMIZER_FILES",
     "latest_for_resume",
     "load_training_state",
     "optimizer_to_files",
@@ -47,6 +50,8 @@ __all__ = [
 ]
 
 STEP_RE = re.compile(r"^step-(\d{7,})$")
+#: The optimizer state of a checkpoint: needed to resume training, not to evaluate.
+OPTIMIZER_FILES = ("optimizer.safetensors", "optimizer.json")
 
 
 class CheckpointError(RuntimeError):
@@ -182,9 +187,10 @@ def resolve(run_dir: str | os.PathLike, which: str | int = "last") -> list[tuple
     raise CheckpointError(f"{run_dir / 'checkpoints'}: no checkpoint at step {step} (have {have})")
 
 
-def verify(folder: str | os.PathLike) -> dict:
-    """Check every file against ``manifest.json``; raise :class:`CheckpointError` naming the
-    first damaged file. Returns the manifest."""
+def verify(folder: str | os.PathLike, only: tuple[str, ...] | list[str] | None = None) -> dict:
+    """Check every file against ``manifest.json`` (or only the files named in ``only``: what
+    evaluation needs, for instance); raise :class:`CheckpointError` naming the first damaged
+    or missing file. Returns the manifest."""
     folder = Path(folder)
     if not folder.is_dir():
         raise CheckpointError(f"{folder}: checkpoint folder not found")
@@ -192,6 +198,11 @@ def verify(folder: str | os.PathLike) -> dict:
     files = manifest.get("files") if isinstance(manifest, dict) else None
     if not isinstance(files, dict):
         raise CheckpointError(f"{folder / 'manifest.json'}: field 'files' missing or not a mapping")
+    if only is not None:
+        unlisted = [n for n in only if n not in files]
+        if unlisted:
+            raise CheckpointError(f"{folder / unlisted[0]}: not listed in {folder / 'manifest.json'}")
+        files = {n: files[n] for n in only}
     for name, info in files.items():
         path = folder / name
         if not path.is_file():
@@ -205,14 +216,45 @@ def verify(folder: str | os.PathLike) -> dict:
     return manifest
 
 
+def strip_optimizer(folder: str | os.PathLike) -> bool:
+    """Remove the optimizer state from a complete checkpoint folder, keeping what evaluation
+    needs (weights, spec, state). The manifest is rewritten first, so a kill in between leaves
+    only unlisted files behind. Returns whether anything was removed."""
+    folder = Path(folder)
+    mpath = folder / "manifest.json"
+    manifest = read_json(mpath)
+    files = manifest.get("files") if isinstance(manifest, dict) else None
+    if not isinstance(files, dict):
+        raise CheckpointError(f"{mpath}: field 'files' missing or not a mapping")
+    listed = [n for n in OPTIMIZER_FILES if n in files]
+    if listed:
+        manifest["files"] = {k: v for k, v in files.items() if k not in OPTIMIZER_FILES}
+        manifest["optimizer"] = "removed (only the newest checkpoint of a run keeps the optimizer state)"
+        atomic_write_json(mpath, manifest)
+    present = [n for n in OPTIMIZER_FILES if (folder / n).exists()]
+    for n in present:
+        (folder / n).unlink()
+    return bool(listed or present)
+
+
+def has_optimizer(folder: str | os.PathLike) -> bool:
+    files = read_json(Path(folder) / "manifest.json").get("files", {})
+    return all(n in files for n in OPTIMIZER_FILES)
+
+
 def save_checkpoint(run_dir: str | os.PathLike, step: int, policy, optimizer: torch.optim.Optimizer,
-                    state: dict, kind: str = "checkpoints") -> Path:
+                    state: dict, kind: str = "checkpoints", keep_optimizer: str = "last") -> Path:
     """Write a complete checkpoint for ``step`` and point ``last`` at it. Returns the folder.
 
     ``state`` is JSON data (RNG states, arguments); ``step`` is added to it. ``kind`` is the
     folder under ``run_dir``: ``checkpoints`` (kept, evaluated) or ``resume`` (a rolling
     checkpoint only for resuming; older ones are removed once the new one is complete).
+    ``keep_optimizer``: ``last`` removes the optimizer state (two thirds of a checkpoint) from
+    every older checkpoint once this one is complete, since resuming only needs the newest;
+    ``all`` keeps it everywhere. Rolling checkpoints older than this one are removed either way.
     """
+    if keep_optimizer not in ("last", "all"):
+        raise ValueError(f"keep_optimizer: expected 'last' or 'all', got {keep_optimizer!r}")
     import cliport  # the policy library: cliport.save(policy, folder)
     from safetensors.torch import save_file
 
@@ -247,10 +289,16 @@ def save_checkpoint(run_dir: str | os.PathLike, step: int, policy, optimizer: to
         os.replace(tmp, final)
     _fsync_dir(ckdir)
     atomic_write_bytes(ckdir / "last", (final.name + "\n").encode())
-    if kind == "resume":
-        for child in ckdir.iterdir():
-            if child.is_dir() and STEP_RE.match(child.name) and child.name != final.name:
+    rdir = Path(run_dir) / "resume"
+    if rdir.is_dir():  # rolling checkpoints older than this one are never resumed from again
+        for child in rdir.iterdir():
+            m = STEP_RE.match(child.name)
+            if child.is_dir() and m and child != final and (kind == "resume" or int(m.group(1)) <= int(step)):
                 shutil.rmtree(child, ignore_errors=True)
+    if keep_optimizer == "last":
+        for _, older in list_checkpoints(run_dir):
+            if older != final:
+                strip_optimizer(older)
     return final
 
 
@@ -277,7 +325,11 @@ def load_training_state(folder: str | os.PathLike) -> dict:
     from safetensors.torch import load_file
 
     folder = Path(folder)
-    verify(folder)
+    manifest = verify(folder)
+    if not all(n in manifest["files"] for n in OPTIMIZER_FILES):
+        raise CheckpointError(
+            f"{folder}: holds no optimizer state, so training cannot resume from it (only the newest "
+            "checkpoint of a run keeps it; train with --keep-optimizer all to keep it in every checkpoint)")
     state = read_json(folder / "state.json")
     meta = read_json(folder / "optimizer.json")
     try:

@@ -22,6 +22,37 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "quickstart": ("cliport.quickstart:main", "demos -> train -> eval -> table on CPU in minutes"),
 }
 
+# name -> "module:function" returning the command's argparse parser, from a module that does not
+# import torch: the arguments (and --help) are handled before the command's module is loaded.
+PARSERS: dict[str, str] = {
+    "train": "cliport.train_args:build_parser",
+}
+
+
+class _DropRandomInitNotice:
+    """open_clip warns "Model initialized randomly" each time a CLIP model is built without
+    weights; in a spec that is ``weights: null``, asked for on purpose, so the command drops it."""
+
+    def filter(self, record) -> bool:
+        return "initialized randomly" not in record.getMessage()
+
+
+#: Commands that run the simulator: PyBullet is imported up front with its banner silenced.
+SIMULATOR_COMMANDS = frozenset({"tasks", "demos", "eval", "ablate", "show", "quickstart"})
+
+
+def _quiet_known_notices(name: str = "") -> None:
+    import logging
+
+    if name in SIMULATOR_COMMANDS:
+        from cliport.data.demos import quiet_simulator_import
+
+        quiet_simulator_import()
+
+    logger = logging.getLogger("open_clip.factory")
+    if not any(isinstance(f, _DropRandomInitNotice) for f in logger.filters):
+        logger.addFilter(_DropRandomInitNotice())
+
 
 def _usage() -> str:
     width = max(len(n) for n in COMMANDS)
@@ -39,8 +70,12 @@ def main(argv: list[str] | None = None) -> int:
     if name not in COMMANDS:
         print(f"cliport: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
+    if name in PARSERS:
+        parser_module, parser_func = PARSERS[name].split(":")
+        getattr(importlib.import_module(parser_module), parser_func)().parse_args(rest)  # exits on --help or bad input
     if os.environ.get(ENV_OPT_OUT, "1") != "0":
         retain_freed_memory()
+    _quiet_known_notices(name)
     module_name, func_name = COMMANDS[name][0].split(":")
     func = getattr(importlib.import_module(module_name), func_name)
     return int(func(rest) or 0)

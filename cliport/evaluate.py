@@ -119,10 +119,9 @@ def _load_policy(folder: Path, device: str | None):
     import cliport
     import torch
 
-    try:
-        ckpt.verify(folder)
-    except ckpt.CheckpointError:
-        raise
+    # Evaluation needs the spec and the weights only (the optimizer state may have been removed);
+    # cliport.load checks the weights against their recorded SHA-256.
+    ckpt.verify(folder, only=("spec.json",))
     dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
     try:
         policy = cliport.load(folder, device=dev)
@@ -299,7 +298,9 @@ def _score(folder: Path, task: str, split: str, seeds: list[int], data_dir: Path
     threads = max(1, (os.cpu_count() or 1) // workers)
     jobs = [(str(folder), task, split, [int(s) for s in c], str(data_dir), device, threads) for c in chunks]
     results: list[EpisodeResult] = []
-    with mp.get_context("spawn").Pool(len(jobs)) as pool:
+    from cliport.data.demos import simulator_worker_init
+
+    with mp.get_context("spawn").Pool(len(jobs), initializer=simulator_worker_init, initargs=(os.getpid(),)) as pool:
         for chunk in pool.imap(_episodes_worker, jobs):
             results.extend(EpisodeResult(**r) for r in chunk)
             if bar is not None:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import sys
@@ -81,11 +82,35 @@ def read_json(path: str | os.PathLike) -> Any:
         raise ValueError(f"{path}: not valid JSON ({err})") from None
 
 
+def atomic_save_tensors(path: str | os.PathLike, tensors: "dict[str, torch.Tensor]",
+                        metadata: dict[str, str] | None = None) -> dict:
+    """Write ``tensors`` as a safetensors file atomically, streamed to disk (no in-memory copy
+    of the file, which for CLIPort's 1.1 GB of weights would double the memory at every
+    checkpoint). Returns ``{"size", "sha256"}`` of the written file."""
+    from safetensors.torch import save_file
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        if hasattr(os, "chmod"):  # mkstemp makes the file 0600; give it the mode open() would
+            os.chmod(tmp, 0o666 & ~_UMASK)
+        save_file(tensors, tmp, metadata=metadata)
+        with open(tmp, "rb") as handle:
+            os.fsync(handle.fileno())
+        record = {"size": os.path.getsize(tmp), "sha256": file_sha256(tmp)}
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    fsync_dir(path.parent)
+    return record
+
+
 def save(policy: "torch.nn.Module", directory: str | os.PathLike) -> Path:
     """Write the policy's weights (trainable parts and buffers; frozen shared encoders are not
     part of its state) as safetensors, and its resolved spec as JSON, into ``directory``."""
-    from safetensors.torch import save as save_tensors
-
     from cliport import __version__
 
     directory = Path(directory)
@@ -94,9 +119,54 @@ def save(policy: "torch.nn.Module", directory: str | os.PathLike) -> Path:
     if spec is None:
         raise ValueError("this policy has no resolved spec; build it with cliport.create_policy")
     state = {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
-    atomic_write_bytes(directory / WEIGHTS_FILE, save_tensors(state, metadata={"format": FORMAT}))
-    atomic_write_json(directory / SPEC_FILE, {"format": FORMAT, "cliport_version": __version__, "spec": spec})
+    record = {"file": WEIGHTS_FILE, **atomic_save_tensors(directory / WEIGHTS_FILE, state, {"format": FORMAT})}
+    del state
+    # The spec file is written last and carries the weights' size and SHA-256, which load() checks.
+    atomic_write_json(directory / SPEC_FILE, {"format": FORMAT, "cliport_version": __version__, "spec": spec,
+                                              "weights": record})
     return directory
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """SHA-256 of a file, read in 1 MiB chunks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _expected_weights(directory: Path, meta: dict) -> tuple[dict, Path] | None:
+    """The size and SHA-256 the weights file must have, and the file that says so: the record
+    in spec.json, else a training checkpoint's manifest.json; None for folders with neither
+    (written before checksums were recorded)."""
+    record = meta.get("weights")
+    if isinstance(record, dict) and "sha256" in record:
+        return record, directory / SPEC_FILE
+    manifest = directory / "manifest.json"
+    if manifest.is_file():
+        files = read_json(manifest).get("files")
+        if isinstance(files, dict) and isinstance(files.get(WEIGHTS_FILE), dict):
+            return files[WEIGHTS_FILE], manifest
+    return None
+
+
+def check_weights_file(directory: str | os.PathLike, meta: dict) -> None:
+    """Raise ``ValueError`` naming the file when the weights differ from their recorded size
+    or SHA-256 (a truncated copy, a flipped bit)."""
+    directory = Path(directory)
+    path = directory / WEIGHTS_FILE
+    expected = _expected_weights(directory, meta)
+    if expected is None:
+        return
+    record, source = expected
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: weights file not found")
+    size = path.stat().st_size
+    if record.get("size") is not None and size != record["size"]:
+        raise ValueError(f"{path}: damaged weights file (size {size} bytes, {source.name} says {record['size']})")
+    if file_sha256(path) != record["sha256"]:
+        raise ValueError(f"{path}: damaged weights file (SHA-256 does not match the one in {source.name})")
 
 
 def load_state(path: str | os.PathLike, device: "str | torch.device" = "cpu") -> "dict[str, torch.Tensor]":
@@ -117,7 +187,8 @@ def load(directory: str | os.PathLike, device: "str | torch.device" = "cpu", ove
     """Rebuild a policy from the spec saved beside its weights and load the weights.
 
     ``overrides`` (dotted ``key=value`` strings) may change how pretrained encoders are found
-    (for example a local weights path), never the trained architecture.
+    (for example a local weights path), never the trained architecture. The weights file is
+    checked against the size and SHA-256 recorded when it was saved before it is read.
     """
     from cliport import create_policy
     from cliport.specs import apply_overrides
@@ -126,6 +197,7 @@ def load(directory: str | os.PathLike, device: "str | torch.device" = "cpu", ove
     meta = read_json(directory / SPEC_FILE)
     if not isinstance(meta, dict) or "spec" not in meta:
         raise ValueError(f"{directory / SPEC_FILE}: missing the 'spec' field")
+    check_weights_file(directory, meta)
     policy = create_policy(apply_overrides(meta["spec"], overrides))
     state = load_state(directory / WEIGHTS_FILE, device="cpu")
     result = policy.load_state_dict(state, strict=False)

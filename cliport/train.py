@@ -139,6 +139,68 @@ def open_training_data(task: str, n_demos: int, data_dir: str | os.PathLike, see
     return data.TrainSampler(task, n_demos=n_demos, root=data_dir, seed=seed, goal=goal)
 
 
+def check_task(task: str, data_dir: str | os.PathLike) -> None:
+    """Raise ``ValueError`` with the close matches unless ``task`` is a multi-task group, a
+    simulated task, or has a training dataset under ``data_dir`` (a task of another simulator)."""
+    import difflib
+
+    from cliport.data import GROUPS, is_group
+    from cliport.data.demos import check_task_name, dataset_dir
+
+    if is_group(task):
+        if task not in GROUPS:
+            close = difflib.get_close_matches(task, list(GROUPS), n=3)
+            hint = f"; did you mean {', '.join(repr(c) for c in close)}?" if close else f"; known: {sorted(GROUPS)}"
+            raise ValueError(f"--task: unknown multi-task group {task!r}{hint}")
+        return
+    if dataset_dir(data_dir, task, "train").is_dir():
+        return
+    try:
+        check_task_name(task)
+    except ValueError as e:
+        raise ValueError(f"--task: {e}") from None
+
+
+def available_memory() -> int | None:
+    """Bytes this process can still allocate: ``MemAvailable`` of ``/proc/meminfo``, lowered
+    to the room left under a cgroup (container) limit; None where neither can be read."""
+    found = []
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                found.append(int(line.split()[1]) * 1024)
+    except (OSError, ValueError, IndexError):
+        pass
+    for limit_file, usage_file in (("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
+                                   ("/sys/fs/cgroup/memory/memory.limit_in_bytes",
+                                    "/sys/fs/cgroup/memory/memory.usage_in_bytes")):
+        try:
+            limit = Path(limit_file).read_text().strip()
+            if limit != "max" and int(limit) < 1 << 60:
+                found.append(max(0, int(limit) - int(Path(usage_file).read_text().strip())))
+            break
+        except (OSError, ValueError):
+            continue
+    return min(found) if found else None
+
+
+def check_memory(params: Sequence[torch.nn.Parameter], available: int | None = None) -> None:
+    """Refuse to start when the gradients and the two Adam moments (three more copies of the
+    trainable weights, allocated on the first steps) cannot fit in the available memory; the
+    kernel would otherwise kill the process mid-run without a message. Activations come on
+    top, so passing this check is necessary, not sufficient (README: Requirements)."""
+    need = 3 * sum(p.numel() * p.element_size() for p in params)
+    have = available_memory() if available is None else available
+    if have is None or have >= need:
+        return
+    n = sum(p.numel() for p in params)
+    raise MemoryError(
+        f"not enough memory to train: {n / 1e6:.0f} M trainable parameters need {need / 2**30:.1f} GiB more "
+        f"for their gradients and Adam state, and only {have / 2**30:.1f} GiB is available (activations "
+        "come on top; see Requirements in README.md). Free memory, use a smaller model, or pass "
+        "--no-memory-check to try anyway")
+
+
 class _Batches:
     """Yields the collated batch of each step, optionally with worker processes."""
 
@@ -283,7 +345,7 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
           save_steps: Sequence[int] | None = None, amp: str | None = None, workers: int = 0,
           device: str | None = None, progress: bool = True, log_every: int = 1,
           resume_every: int | None = 1000, sampler=None, stop_after: int | None = None,
-          channels_last: bool = False) -> TrainResult:
+          channels_last: bool = False, keep_optimizer: str = "last", memory_check: bool = True) -> TrainResult:
     """Train ``preset`` on ``task`` with ``demos`` demonstrations for ``steps`` iterations.
 
     ``batch_size`` is per process; with ``torchrun`` the global batch is ``world * batch_size``.
@@ -294,6 +356,12 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
     ``stop_after`` stops (after checkpointing) at that step, to simulate an interruption.
     ``channels_last`` keeps the convolution weights in channels-last memory format (see
     ``bench/README.md`` for where it is faster); checkpoints are written contiguous either way.
+    ``keep_optimizer``: ``last`` keeps the optimizer state (twice the weights' size) only in the
+    newest checkpoint, the one a resume starts from; ``all`` keeps it in every checkpoint.
+    ``memory_check`` refuses to start (``MemoryError``) when the available memory cannot hold
+    the gradients and Adam moments on top of the weights.
+
+    The task, the data and the spec are checked before any weight is built or any file written.
     """
     import cliport
 
@@ -316,11 +384,19 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
                 "channels_last": bool(channels_last)}
     _check_run_args(run_dir, run_args)
     checkpoint_steps = save_steps_for(steps, save_steps)
+    if keep_optimizer not in ("last", "all"):
+        raise ValueError(f"keep_optimizer: expected 'last' or 'all', got {keep_optimizer!r}")
+
+    # Bad input fails here, before any weight exists and before the run folder is written.
+    goal_kind = cliport.validate(spec).get("goal", "language")
+    latest = ckpt.latest_for_resume(run_dir)
+    if sampler is None and (latest is None or latest[0] < steps):
+        check_task(task, data_dir)
+        sampler = open_training_data(task, demos, data_dir, seed, goal_kind)
 
     # Model and optimizer, then resume.
     resume_step = 0
     existing = ckpt.list_checkpoints(run_dir)
-    latest = ckpt.latest_for_resume(run_dir)
     if latest is not None:
         resume_step, folder = latest
         loaded = ckpt.load_training_state(folder)
@@ -334,6 +410,8 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
         policy.to(memory_format=torch.channels_last)
     policy.train()
     params = list(policy.trainable_parameters())
+    if memory_check and dev.type == "cpu":
+        check_memory(params)
     # The original keeps one Adam for the attention (pick) parameters and one for the transport
     # (place) parameters. Adam is per-parameter, and the two sets are disjoint, so a single Adam
     # over both equals the pair exactly.
@@ -396,10 +474,11 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
                 bar.update(1)
                 bar.set_postfix(pick=f"{record['pick']:.4g}", place=f"{record['place']:.4g}")  # mean losses are ~1e-4
             if step in checkpoint_steps:
-                _save(run_dir, step, policy, optimizer, scaler, dev, dist_info, amp)
+                _save(run_dir, step, policy, optimizer, scaler, dev, dist_info, amp, keep_optimizer=keep_optimizer)
                 result.checkpoints.append(step)
             elif (resume_every and step % resume_every == 0) or (stop_after is not None and step == last_step):
-                _save(run_dir, step, policy, optimizer, scaler, dev, dist_info, amp, kind="resume")
+                _save(run_dir, step, policy, optimizer, scaler, dev, dist_info, amp, kind="resume",
+                      keep_optimizer=keep_optimizer)
     finally:
         if bar is not None:
             bar.close()
@@ -412,7 +491,7 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
     return result
 
 
-def _save(run_dir, step, policy, optimizer, scaler, dev, dist_info, amp, kind="checkpoints"):
+def _save(run_dir, step, policy, optimizer, scaler, dev, dist_info, amp, kind="checkpoints", keep_optimizer="last"):
     if dist_info.enabled:
         import torch.distributed as dist
 
@@ -423,7 +502,7 @@ def _save(run_dir, step, policy, optimizer, scaler, dev, dist_info, amp, kind="c
                "sampler": {"kind": "stateless", "rule": "numpy.random.default_rng([seed, step, index])",
                            "next_step": step + 1}}
         state = {"rng": rng, "grad_scaler": scaler.state_dict() if amp == "fp16" else None}
-        ckpt.save_checkpoint(run_dir, step, policy, optimizer, state, kind=kind)
+        ckpt.save_checkpoint(run_dir, step, policy, optimizer, state, kind=kind, keep_optimizer=keep_optimizer)
     if dist_info.enabled:
         import torch.distributed as dist
 
@@ -440,40 +519,37 @@ def _parse_sets(values: Sequence[str]) -> list[str]:
     return list(values)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="cliport train", description="Train a policy from a preset.")
-    p.add_argument("--preset", required=True, help="preset name or spec file")
-    p.add_argument("--task", required=True, help="task or multi-task group")
-    p.add_argument("--demos", type=int, required=True, help="number of training demonstrations")
-    p.add_argument("--steps", type=int, required=True, help="training iterations")
-    p.add_argument("--batch-size", type=int, default=1, help="batch per process (default 1, as the paper)")
-    p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
-                   help="spec override (dotted key), repeatable")
-    p.add_argument("--out", required=True, help="run folder")
-    p.add_argument("--data", default=None, help="dataset root (default: RUN/../data)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--save-steps", type=int, nargs="+", default=None,
-                   help="checkpoint steps (default: the paper's, truncated to --steps)")
-    p.add_argument("--amp", choices=["bf16", "fp16", "none"], default=None)
-    p.add_argument("--workers", type=int, default=0, help="data-loading worker processes")
-    p.add_argument("--resume-every", type=int, default=1000,
-                   help="steps between rolling resume checkpoints (0: off)")
-    p.add_argument("--device", default=None)
-    p.add_argument("--channels-last", action="store_true",
-                   help="convolution weights in channels-last memory format (faster on some CPUs and GPUs)")
-    p.add_argument("--log-every", type=int, default=1)
-    p.add_argument("--no-progress", action="store_true")
-    return p
+# The parser lives in a module without torch, so `cliport train --help` answers at once.
+from cliport.train_args import build_parser  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    res = train(args.preset, args.task, args.demos, args.steps, args.out, batch_size=args.batch_size,
-                overrides=_parse_sets(args.sets) or None, data_dir=args.data, seed=args.seed,
-                save_steps=args.save_steps, amp=None if args.amp == "none" else args.amp,
-                workers=args.workers, device=args.device, progress=not args.no_progress,
-                log_every=args.log_every, resume_every=args.resume_every or None,
-                channels_last=args.channels_last)
+    from cliport.data.episode import EpisodeError
+    from cliport.registry import SpecError
+
+    try:
+        res = train(args.preset, args.task, args.demos, args.steps, args.out, batch_size=args.batch_size,
+                    overrides=_parse_sets(args.sets) or None, data_dir=args.data, seed=args.seed,
+                    save_steps=args.save_steps, amp=None if args.amp == "none" else args.amp,
+                    workers=args.workers, device=args.device, progress=not args.no_progress,
+                    log_every=args.log_every, resume_every=args.resume_every or None,
+                    channels_last=args.channels_last, keep_optimizer=args.keep_optimizer,
+                    memory_check=not args.no_memory_check)
+    except (SpecError, EpisodeError, ckpt.CheckpointError, FileNotFoundError, ValueError, FloatingPointError) as e:
+        print(f"cliport train: error: {e}", file=sys.stderr)
+        return 1
+    except (MemoryError, torch.OutOfMemoryError) as e:
+        detail = str(e) or "an allocation failed"
+        print(f"cliport train: error: out of memory ({detail}); see Requirements in README.md for the "
+              "memory each preset needs", file=sys.stderr)
+        return 1
+    except RuntimeError as e:
+        if "can't allocate memory" not in str(e) and "not enough memory" not in str(e):
+            raise
+        print(f"cliport train: error: out of memory ({str(e).splitlines()[0]}); see Requirements in "
+              "README.md for the memory each preset needs", file=sys.stderr)
+        return 1
     if int(os.environ.get("RANK", "0")) == 0:
         if res.resumed_from >= res.steps:
             print(f"{res.run_dir}: already trained for {res.steps} steps")

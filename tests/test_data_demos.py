@@ -300,3 +300,21 @@ def test_workers_die_with_a_killed_parent(tmp_path):
             proc.wait()
     rep = _gen(run, "train", 6, workers=1)  # the folder resumes cleanly afterwards
     assert verify_dataset(rep.path).ok
+
+
+def test_verify_catches_an_edited_episode_count(tmp_path):
+    rep = _gen(tmp_path, "train", 3)
+    path = rep.path / "manifest.json"
+    m = json.loads(path.read_text())
+    m["n_episodes"] = 2
+    path.write_text(json.dumps(m))
+    res = verify_dataset(rep.path)
+    assert not res.ok
+    assert any("field 'n_episodes' is 2 but the episode list holds 3" in p for p in res.problems)
+
+
+def test_a_misspelled_task_fails_before_any_folder_or_attempt(tmp_path):
+    with pytest.raises(ValueError, match="unknown task 'put-block-in-bowl-seen-color'; did you mean "
+                                         "'put-block-in-bowl-seen-colors'"):
+        generate("put-block-in-bowl-seen-color", "train", 2, tmp_path, progress=False)
+    assert list(tmp_path.iterdir()) == []

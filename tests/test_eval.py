@@ -119,3 +119,16 @@ def test_eval_errors_name_the_problem(run, tmp_path, capsys):
                   "--checkpoint", "1", "--no-progress"])
     assert rc == 1
     assert "step-0000001/weights.safetensors" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_eval_needs_only_the_weights(run, tmp_path):
+    """Evaluation reads the spec and the weights; a checkpoint without its optimizer files (all
+    but the newest, by default, or deleted by hand) is scored like any other."""
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy, ignore=shutil.ignore_patterns("eval"))
+    folder = copy / "checkpoints" / "step-0000002"
+    for name in ("optimizer.safetensors", "optimizer.json", "state.json"):
+        (folder / name).unlink(missing_ok=True)
+    out = ev.evaluate(copy, TASK, "val", 1, 2, progress=False)
+    assert set(out["scores"]) == {"2"}

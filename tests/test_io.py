@@ -31,3 +31,56 @@ def test_a_failed_write_keeps_the_old_file(tmp_path, monkeypatch):
         io.atomic_write_bytes(target, b"new")
     assert target.read_bytes() == b"old"
     assert [p.name for p in tmp_path.iterdir()] == ["f.bin"]
+
+
+def test_weights_are_checked_against_the_recorded_checksum(tmp_path):
+    """A flipped bit in a weights file is refused, whether the checksum comes from spec.json
+    (cliport.save) or from a training checkpoint's manifest.json (older spec files)."""
+    folder = tmp_path / "model"
+    folder.mkdir()
+    weights = folder / io.WEIGHTS_FILE
+    weights.write_bytes(bytes(range(256)) * 64)
+    record = {"file": io.WEIGHTS_FILE, "size": weights.stat().st_size, "sha256": io.file_sha256(weights)}
+    io.check_weights_file(folder, {"spec": {}, "weights": record})
+    raw = bytearray(weights.read_bytes())
+    raw[len(raw) // 2] ^= 0x01
+    weights.write_bytes(bytes(raw))
+    with pytest.raises(ValueError, match=r"model/weights.safetensors: damaged weights file \(SHA-256 .* spec.json\)"):
+        io.check_weights_file(folder, {"spec": {}, "weights": record})
+    io.atomic_write_json(folder / "manifest.json", {"files": {io.WEIGHTS_FILE: record}})
+    with pytest.raises(ValueError, match=r"SHA-256 does not match the one in manifest.json"):
+        io.check_weights_file(folder, {"spec": {}})
+    weights.write_bytes(bytes(raw[:-3]))
+    with pytest.raises(ValueError, match=r"size 16381 bytes, manifest.json says 16384"):
+        io.check_weights_file(folder, {"spec": {}})
+
+
+@pytest.mark.slow
+def test_load_refuses_a_flipped_bit(tmp_path):
+    import cliport
+
+    policy = cliport.create_policy("transporter", ["place.n_rotations=4"])
+    folder = cliport.save(policy, tmp_path / "model")
+    meta = io.read_json(folder / io.SPEC_FILE)
+    assert meta["weights"] == {"file": io.WEIGHTS_FILE, "size": (folder / io.WEIGHTS_FILE).stat().st_size,
+                               "sha256": io.file_sha256(folder / io.WEIGHTS_FILE)}
+    cliport.load(folder)
+    raw = bytearray((folder / io.WEIGHTS_FILE).read_bytes())
+    raw[len(raw) - 1000] ^= 0x10  # inside a tensor: safetensors itself would not notice
+    (folder / io.WEIGHTS_FILE).write_bytes(bytes(raw))
+    with pytest.raises(ValueError, match="weights.safetensors: damaged weights file"):
+        cliport.load(folder)
+
+
+def test_quiet_native_output_silences_c_level_writes_and_restores_them(capfd):
+    import ctypes
+
+    libc = ctypes.CDLL(None)
+    with io.quiet_native_output():
+        libc.printf(b"from C on stdout, buffered\n")
+        os.write(2, b"from C on stderr\n")
+    libc.printf(b"visible again\n")
+    libc.fflush(None)
+    out, err = capfd.readouterr()
+    assert "from C" not in out + err
+    assert "visible again" in out

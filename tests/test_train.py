@@ -295,3 +295,74 @@ def test_two_gloo_processes_equal_one_with_the_doubled_batch(tmp_path, data_root
     # Adam normalises the update, so float noise in tiny gradients can move a weight by up to lr.
     worst = max((a[k] - b[k]).abs().max().item() for k in a)
     assert worst <= 2.5 * tr.LR
+
+
+# ----------------------------------------------------------------------------- first-run errors
+
+
+def test_memory_check_refuses_what_cannot_fit():
+    params = [torch.nn.Parameter(torch.zeros(1000, 1000))]  # 4 MB of weights: 12 MB more to train
+    with pytest.raises(MemoryError, match=r"1 M trainable parameters need 0\.0 GiB more.*--no-memory-check"):
+        tr.check_memory(params, available=8 * 2**20)
+    tr.check_memory(params, available=16 * 2**20)
+    assert tr.available_memory() is None or tr.available_memory() > 0
+
+
+def test_cli_errors_are_one_line_and_write_nothing(tmp_path, capsys, monkeypatch):
+    base = ["--preset", "transporter", "--demos", "1", "--steps", "1", "--data", str(tmp_path / "data"),
+            "--no-progress", "--set", "place.n_rotations=4"]
+    run = tmp_path / "run"
+    # A misspelled task: caught before any weight is built, with the close matches.
+    assert tr.main(base + ["--task", "put-block-in-bowl-seen-color", "--out", str(run)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("cliport train: error: --task: unknown task")
+    assert "did you mean 'put-block-in-bowl-seen-colors'" in err[0]
+    assert not run.exists()
+    # A bad spec override names the option.
+    assert tr.main(base + ["--task", TASK, "--out", str(run), "--set", "place.crop_sise=48"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "place.crop_sise" in err[0] and "crop_size" in err[0]
+    assert not run.exists()
+    # A multi-task group is checked too.
+    assert tr.main(base + ["--task", "multi-language-conditioned-x", "--out", str(run)]) == 1
+    assert "did you mean 'multi-language-conditioned'" in capsys.readouterr().err
+    assert not run.exists()
+
+
+@pytest.mark.slow
+def test_too_few_demos_and_too_little_memory_leave_no_run_folder(tmp_path, data_root, capsys, monkeypatch):
+    base = ["--preset", "transporter", "--task", TASK, "--steps", "1", "--data", str(data_root),
+            "--no-progress", "--set", "place.n_rotations=4"]
+    run = tmp_path / "run"
+    assert tr.main(base + ["--demos", "50", "--out", str(run)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "n_demos=50" in err[0] and "manifest.json" in err[0]
+    assert not run.exists()
+    monkeypatch.setattr(tr, "available_memory", lambda: 2**20)
+    assert tr.main(base + ["--demos", "1", "--out", str(run)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not enough memory to train" in err[0]
+    assert not run.exists()
+
+
+@pytest.mark.slow
+def test_only_the_newest_checkpoint_keeps_the_optimizer_and_resume_still_works(tmp_path, data_root):
+    kw = dict(overrides=TINY_TRANSPORTER, data_dir=data_root, seed=5, save_steps=[1, 2], progress=False)
+    full = tr.train("transporter", TASK, 2, 3, tmp_path / "full", keep_optimizer="all", **kw)
+    light = tr.train("transporter", TASK, 2, 3, tmp_path / "light", stop_after=2, **kw)
+    folders = dict(ckpt.list_checkpoints(tmp_path / "light"))
+    assert sorted(folders) == [1, 2]
+    assert not ckpt.has_optimizer(folders[1]) and ckpt.has_optimizer(folders[2])
+    assert not (folders[1] / "optimizer.safetensors").exists()
+    ckpt.verify(folders[1])  # the manifest no longer lists what was removed
+    size = {s: sum(p.stat().st_size for p in f.iterdir()) for s, f in folders.items()}
+    assert size[1] < 0.5 * size[2]
+    with pytest.raises(ckpt.CheckpointError, match="holds no optimizer state.*--keep-optimizer all"):
+        ckpt.load_training_state(folders[1])
+    assert all(ckpt.has_optimizer(f) for _, f in ckpt.list_checkpoints(tmp_path / "full"))
+    # The run resumes from the newest checkpoint and continues exactly.
+    rest = tr.train("transporter", TASK, 2, 3, tmp_path / "light", **kw)
+    assert rest.resumed_from == 2
+    got = [r["total"] for r in light.losses + rest.losses]
+    assert got == [r["total"] for r in full.losses]
+    assert [s for s, f in ckpt.list_checkpoints(tmp_path / "light") if ckpt.has_optimizer(f)] == [3]

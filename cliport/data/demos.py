@@ -58,6 +58,8 @@ __all__ = [
     "generate",
     "run_episode",
     "exit_with_parent",
+    "check_task_name",
+    "simulator_worker_init",
 ]
 
 GENERATOR_VERSION = 1
@@ -294,10 +296,44 @@ def exit_with_parent(parent_pid: int) -> None:
     threading.Thread(target=watch, name="cliport-parent-watch", daemon=True).start()
 
 
+def quiet_simulator_import() -> None:
+    """Import PyBullet with the banner it prints on stderr at import silenced (in a worker it
+    would land in the middle of the parent's progress bar). Nothing happens if it is absent."""
+    if "pybullet" in sys.modules:
+        return
+    from cliport.io import quiet_native_output
+
+    try:
+        with quiet_native_output():
+            import pybullet  # noqa: F401
+    except ImportError:
+        pass
+
+
+def check_task_name(task: str) -> None:
+    """Raise ``ValueError`` naming the close matches unless ``task`` is a simulated task id
+    (checked before anything runs, instead of failing every attempt)."""
+    quiet_simulator_import()
+    from cliport.envs.tasks import get_task
+
+    try:
+        get_task(task)
+    except KeyError as e:
+        raise ValueError(str(e.args[0])) from None
+
+
+def simulator_worker_init(parent_pid: int) -> None:
+    """Initializer for pools of simulator workers: end with the parent, import PyBullet quietly."""
+    exit_with_parent(parent_pid)
+    quiet_simulator_import()
+
+
 def _worker_init(task: str, split: str, factory: EnvFactory | str | None, env_options: dict, sys_path: list[str],
                  own_process: bool = True, parent_pid: int | None = None) -> None:
     if own_process and parent_pid is not None:
         exit_with_parent(parent_pid)
+    if own_process and factory is None:
+        quiet_simulator_import()
     for p in sys_path:
         if p not in sys.path:
             sys.path.append(p)
@@ -560,6 +596,8 @@ def generate(
         raise ValueError(f"n must be >= 1, got {n}")
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
+    if env_factory is None:
+        check_task_name(task)
     env_options = dict(env_options or {})
     if cameras and env_factory is None:
         env_options.setdefault("record_cameras", True)

@@ -77,6 +77,8 @@ def verify_dataset(folder: str | os.PathLike) -> VerifyResult:
         problems.append(f"{mpath}: field 'seeds' does not match the episode list")
     if m["seeds"] != sorted(m["seeds"]):
         problems.append(f"{mpath}: field 'seeds' is not in seed order")
+    if m.get("n_episodes") != len(m["episodes"]):
+        problems.append(f"{mpath}: field 'n_episodes' is {m.get('n_episodes')!r} but the episode list holds {len(m['episodes'])}")
     if m.get("complete") and len(m["episodes"]) != m.get("n_requested"):
         problems.append(f"{mpath}: complete but holds {len(m['episodes'])} of {m.get('n_requested')} episodes")
     if not m.get("complete"):
