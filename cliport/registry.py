@@ -69,6 +69,11 @@ class Option:
 
 _registries: dict[str, "Registry"] = {}
 _build_path: contextvars.ContextVar[str] = contextvars.ContextVar("cliport_build_path", default="")
+# id(spec node) -> the dotted path where the spec writes it, for the nodes handed to a
+# component's constructor while it runs. A parent may pass such a node on as a template (the
+# policy's ``streams`` go to both heads); built there, its errors still name the path a user
+# can set (``streams.semantic.vision.weights``), not where the template was used.
+_spec_paths: contextvars.ContextVar[dict[int, str]] = contextvars.ContextVar("cliport_spec_paths", default={})
 
 
 def registries() -> dict[str, "Registry"]:
@@ -300,7 +305,7 @@ class Registry:
         if node is None or not isinstance(node, dict):
             return node
         parent = _build_path.get()
-        path = _join(parent, name) if name else parent
+        path = _spec_paths.get().get(id(node)) or (_join(parent, name) if name else parent)
         resolved = self.validate(node, path)
         cls = self.get(resolved["type"], path)
         options = self.options_of(cls)
@@ -309,10 +314,13 @@ class Registry:
             raise SpecError(path, f"{resolved['type']!r} needs derived values {missing} from its parent")
         kwargs = {k: v for k, v in resolved.items() if k != "type"}
         kwargs.update({k: v for k, v in derived.items() if k in options})
+        nodes = {id(v): _join(path, k) for k, v in kwargs.items() if k in resolved and isinstance(v, dict)}
         token = _build_path.set(path)
+        paths_token = _spec_paths.set({**_spec_paths.get(), **nodes})
         try:
             obj = cls(**kwargs)
         finally:
+            _spec_paths.reset(paths_token)
             _build_path.reset(token)
         try:
             obj.spec = resolved

@@ -32,6 +32,20 @@ def list_presets() -> list[str]:
     return sorted(p.name[: -len(".yaml")] for p in folder.iterdir() if p.name.endswith(".yaml"))
 
 
+def _yaml_problem(err: yaml.YAMLError) -> str:
+    """`` at line L, column C: problem (context at line ..)`` on one line, lines and columns
+    counted from 1, instead of PyYAML's multi-line text naming "<unicode string>"."""
+    mark = getattr(err, "problem_mark", None)
+    problem = getattr(err, "problem", None)
+    if mark is None or problem is None:
+        return f": {' '.join(str(err).split())}"
+    out = f" at line {mark.line + 1}, column {mark.column + 1}: {problem}"
+    context, cmark = getattr(err, "context", None), getattr(err, "context_mark", None)
+    if context:
+        out += f" ({context}" + (f" at line {cmark.line + 1}, column {cmark.column + 1})" if cmark else ")")
+    return out
+
+
 def _read_file(path: Path) -> dict:
     try:
         text = path.read_text()
@@ -39,8 +53,10 @@ def _read_file(path: Path) -> dict:
         raise SpecError(str(path), f"cannot read spec file: {err.strerror or err}") from None
     try:
         data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
-    except (yaml.YAMLError, json.JSONDecodeError) as err:
-        raise SpecError(str(path), f"not valid {'JSON' if path.suffix == '.json' else 'YAML'}: {err}") from None
+    except json.JSONDecodeError as err:
+        raise SpecError(str(path), f"not valid JSON at line {err.lineno}, column {err.colno}: {err.msg}") from None
+    except yaml.YAMLError as err:
+        raise SpecError(str(path), f"not valid YAML{_yaml_problem(err)}") from None
     if not isinstance(data, dict):
         raise SpecError(str(path), "a spec file must contain a mapping at its top level")
     return data
@@ -109,7 +125,7 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     try:
         value = yaml.safe_load(raw) if raw.strip() else None
     except yaml.YAMLError as err:
-        raise SpecError(key, f"cannot parse the value {raw!r}: {err}") from None
+        raise SpecError(key, f"cannot parse the value {raw!r}{_yaml_problem(err)}") from None
     return parts, value
 
 

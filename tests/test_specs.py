@@ -176,3 +176,55 @@ def test_positional_constructor_arguments_are_refused():
         class Positional:  # noqa: F841
             def __init__(self, width: int = 3):
                 pass
+
+
+def test_syntax_errors_give_line_and_column_on_one_line(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("extends: cliport\nplace:\n  crop_size: 48\n   bad: [1\n")
+    with pytest.raises(SpecError) as info:
+        load_spec(bad)
+    msg = str(info.value)
+    assert msg.startswith(f"{bad}: not valid YAML at line 4, column 7: ")
+    assert "\n" not in msg and "<unicode string>" not in msg
+    js = tmp_path / "bad.json"
+    js.write_text('{"a": 1,\n "b": }')
+    with pytest.raises(SpecError, match=r"bad.json: not valid JSON at line 2, column 7"):
+        load_spec(js)
+    with pytest.raises(SpecError, match=r"head.width: cannot parse the value '\[1' at line 1, column 3"):
+        parse_override("head.width=[1")
+
+
+HOLDERS = Registry("test_holders")
+
+
+@PARTS.register("needs_file")
+class NeedsFile:
+    def __init__(self, *, weights: str | None = None, channels: Annotated[int, DERIVED]):
+        if weights == "missing":
+            from cliport import registry
+
+            raise FileNotFoundError(f"{registry._build_path.get()}.weights: file not available")
+
+
+@HOLDERS.register("holder")
+class Holder:
+    def __init__(self, *, template: Annotated[dict, DERIVED], channels: Annotated[int, DERIVED]):
+        self.inner = PARTS.build(template, "inner", channels=channels)
+
+
+@WHOLES.register("shared_template")
+class SharedTemplate:
+    def __init__(self, *, template: Annotated[dict, Child("test_parts")], left: Annotated[dict, Child("test_holders")]):
+        self.left = HOLDERS.build(left, "left", template=template, channels=2)
+
+
+def test_a_template_built_by_a_child_names_the_path_the_spec_writes():
+    """The policy hands its ``streams`` to both heads, which build them: an error raised while
+    they do names ``streams...`` (what a user can set), not ``pick.fcn...``."""
+    spec = {"type": "shared_template", "template": {"type": "needs_file", "weights": "missing"},
+            "left": {"type": "holder"}}
+    with pytest.raises(FileNotFoundError) as info:
+        WHOLES.build(spec)
+    assert str(info.value).startswith("template.weights:")
+    built = WHOLES.build({**spec, "template": {"type": "needs_file"}})
+    assert isinstance(built.left.inner, NeedsFile)
