@@ -13,7 +13,9 @@ Layout of ``RUN/checkpoints/``::
 
 A checkpoint folder is first written as ``.tmp-step-...`` and renamed when complete, so a
 folder named ``step-...`` is always whole. ``manifest.json`` lets :func:`verify` name the file
-that was damaged afterwards.
+that was damaged afterwards. By default only the newest checkpoint of a run keeps the two
+optimizer files (resuming needs them, evaluation does not); they are removed from the older
+ones, and from their manifests, once a newer checkpoint is complete.
 """
 from __future__ import annotations
 
