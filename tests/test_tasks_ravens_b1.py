@@ -17,11 +17,10 @@ pytest.importorskip("pybullet")
 pytest.importorskip("gymnasium")
 
 from cliport.envs import assets, assets_ravens, get_task, make  # noqa: E402
-from cliport.envs.task import apply, invert, multiply, yaw_pose  # noqa: E402
+from cliport.envs.task import COLORS, apply, invert, multiply, yaw_pose  # noqa: E402
 from cliport.geometry import PIXEL_SIZE, TASK_BOUNDS, yaw_from_quat  # noqa: E402
 
 ORACLE_EPISODES = int(os.environ.get("CLIPORT_ORACLE_EPISODES", "2"))
-WORKSPACE_RGB = np.array([51.0, 51.0, 51.0])  # the dark workspace plate
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -68,10 +67,29 @@ def place(env, body, pose):
     env.client.resetBasePositionAndOrientation(body, [float(x) for x in pose[0]], [float(x) for x in pose[1]])
 
 
-def footprint_share(obs, pose, rects, rgb, margin=PIXEL_SIZE / 2):
-    """Share of the heightmap cells covered by ``rects`` (``[(size_xy, centre_xy)]`` in the
-    frame of ``pose``, each grown by ``margin``) whose fused colour is nearer ``rgb`` than the
-    workspace's; also returns how many cells the footprint has."""
+def rects(parts, margin=PIXEL_SIZE / 2):
+    """Footprint test of rectangles ``[(size_xy, centre_xy)]`` (object frame), each grown by
+    ``margin`` (half a cell by default, so that lines thinner than a cell still cover cells)."""
+
+    def inside(x, y):
+        hit = np.zeros(x.shape, dtype=bool)
+        for (sx, sy), (cx, cy) in parts:
+            hit |= (np.abs(x - cx) <= sx / 2 + margin) & (np.abs(y - cy) <= sy / 2 + margin)
+        return hit
+
+    return inside
+
+
+def disc(radius, centre=(0.0, 0.0)):
+    return lambda x, y: (x - centre[0]) ** 2 + (y - centre[1]) ** 2 <= radius * radius
+
+
+def footprint_share(obs, pose, inside, rgb, chroma=False):
+    """Share of the heightmap cells of a footprint (``inside(x, y)`` in the frame of ``pose``,
+    tested at the cell centres) whose fused colour is nearer ``rgb`` (0..255) than the table's
+    (the median colour of the whole map); with ``chroma`` nearer in direction (hue and
+    saturation, whatever the shading), for colored targets on the gray table. Also returns how
+    many cells the footprint has."""
     rows, cols = obs["color"].shape[:2]
     u, v = np.mgrid[0:rows, 0:cols]
     world = np.stack([
@@ -80,12 +98,17 @@ def footprint_share(obs, pose, rects, rgb, margin=PIXEL_SIZE / 2):
         np.zeros(u.size),
     ])
     local = apply(invert(pose), world)
-    inside = np.zeros(u.size, dtype=bool)
-    for (sx, sy), (cx, cy) in rects:
-        inside |= (np.abs(local[0] - cx) <= sx / 2 + margin) & (np.abs(local[1] - cy) <= sy / 2 + margin)
-    color = obs["color"].reshape(-1, 3)[inside].astype(np.float64)
-    near = np.linalg.norm(color - np.asarray(rgb, dtype=np.float64), axis=1) < np.linalg.norm(color - WORKSPACE_RGB, axis=1)
-    return float(near.mean()) if near.size else 0.0, int(inside.sum())
+    hit = inside(local[0], local[1])
+    all_colors = obs["color"].reshape(-1, 3).astype(np.float64)
+    table = np.median(all_colors, axis=0)
+    color = all_colors[hit]
+    rgb = np.asarray(rgb, dtype=np.float64)
+    if chroma:
+        unit = color / (np.linalg.norm(color, axis=1, keepdims=True) + 1e-9)
+        near = unit @ (rgb / np.linalg.norm(rgb)) > unit @ (table / np.linalg.norm(table))
+    else:
+        near = np.linalg.norm(color - rgb, axis=1) < np.linalg.norm(color - table, axis=1)
+    return float(near.mean()) if near.size else 0.0, int(hit.sum())
 
 
 # ---------------------------------------------------------------------------------------------
@@ -161,16 +184,95 @@ def test_block_insertion_fixture_is_visible():
         for seed in (10_001, 10_003):
             obs, _ = env.reset(seed=seed)
             fixture = env.obj_ids["fixed"][0]
-            walls = [((s[0], s[1]), c[:2]) for s, c in assets_ravens.FIXTURE_WALLS]
+            walls = rects([((s[0], s[1]), c[:2]) for s, c in assets_ravens.FIXTURE_WALLS])
             share, cells = footprint_share(obs, env.pose(fixture), walls, np.array(assets_ravens.GRAY[:3]) * 255)
             assert cells > 50 and share > 0.6, (seed, share, cells)
+            # the same outline 5 cm away is not there
+            off = (env.pose(fixture)[0] + [0.05, 0.05, 0.0], env.pose(fixture)[1])
+            assert footprint_share(obs, off, walls, np.array(assets_ravens.GRAY[:3]) * 255)[0] < 0.4
             block = env.obj_ids["rigid"][0]
-            ell = [((s[0], s[1]), c[:2]) for s, c in assets_ravens.ELL_BOXES]
-            share, cells = footprint_share(obs, env.pose(block), ell, np.array(assets_ravens.RED[:3]) * 255, margin=-PIXEL_SIZE)
+            ell = rects([((s[0], s[1]), c[:2]) for s, c in assets_ravens.ELL_BOXES], margin=-PIXEL_SIZE)
+            share, cells = footprint_share(obs, env.pose(block), ell, np.array(assets_ravens.RED[:3]) * 255)
             assert share > 0.9, (seed, share, cells)
     finally:
         env.close()
 
 
+@pytest.mark.slow
 def test_block_insertion_oracle():
     check_oracle("block-insertion", "train")
+
+
+# ---------------------------------------------------------------------------------------------
+# place-red-in-green
+
+
+def _color_name(env, body):
+    rgba = env.object_colors[body]
+    return min(COLORS, key=lambda c: sum((a - b) ** 2 for a, b in zip(COLORS[c], rgba[:3])))
+
+
+def test_place_red_in_green_scene():
+    from cliport.envs.tasks.place_red_in_green import PlaceRedInGreen
+
+    assert get_task("place-red-in-green") == (PlaceRedInGreen, {})
+    for mode, seeds in (("train", (0, 4)), ("test", (10_001,))):
+        env = make("place-red-in-green", mode=mode)
+        try:
+            for seed in seeds:
+                obs, info = env.reset(seed=seed)
+                (goal,) = env.task.goals
+                n_blocks, n_bowls = len(goal.objs), len(goal.targets)
+                assert 1 <= n_blocks <= n_bowls <= 3
+                assert info["max_steps"] == 10 and env.task.pos_eps == 0.05
+                assert info["lang_goal"] == "put the red blocks in a green bowl"
+                assert goal.metric == "pose" and not goal.replace and goal.rotations
+                assert np.array_equal(goal.matches, np.ones((n_blocks, n_bowls)))
+                bowls = env.obj_ids["fixed"]
+                assert len(bowls) == n_bowls and all(_color_name(env, b) == "green" for b in bowls)
+                blocks = [b for b, _ in goal.objs]
+                assert all(_color_name(env, b) == "red" for b in blocks)
+                # six rigid distractors: blocks never red, bowls never green, colors in COLORS order
+                distractors = [b for b in env.obj_ids["rigid"] if b not in blocks]
+                assert len(distractors) == 6
+                for k, body in enumerate(distractors):
+                    is_block = env.object_sizes[body] == (0.04, 0.04, 0.04)
+                    allowed = [c for c in COLORS if c != ("red" if is_block else "green")]
+                    assert _color_name(env, body) == allowed[k % len(allowed)]
+                assert env.task.step_reward(env, goal) == 0.0
+                # the green bowls are visible in the fused colour map
+                centre = getattr(assets, "BOWL_OFFSET", (0.0, 0.0))
+                radius = assets.BOWL_RADIUS - PIXEL_SIZE
+                for target in goal.targets:
+                    share, cells = footprint_share(obs, target, disc(radius, centre), np.array(COLORS["green"]) * 255, chroma=True)
+                    assert cells > 800 and share > 0.9, (seed, share)
+        finally:
+            env.close()
+
+
+def test_place_red_in_green_reward_counts_blocks_in_any_green_bowl():
+    env = make("place-red-in-green", mode="train", renderer="tiny")
+    try:
+        for seed in range(0, 40, 2):  # a scene with two red blocks and more than one bowl
+            env.reset(seed=seed)
+            goal = env.task.goals[0]
+            if len(goal.objs) == 2 and len(goal.targets) >= 2:
+                break
+        else:
+            pytest.fail("no scene with two red blocks in 20 seeds")
+        (a, _), (b, _) = goal.objs
+        bowl0, bowl1 = goal.targets[:2]
+        lift = np.array([0.0, 0.0, 0.03])
+        place(env, a, (bowl0[0] + lift + [0.04, 0.0, 0.0], bowl0[1]))  # 4 cm off centre still counts
+        assert env.task.step_reward(env, goal) == pytest.approx(0.5)
+        place(env, b, (bowl1[0] + lift, (0.0, 0.0, 0.38, 0.92)))  # any rotation
+        assert env.task.step_reward(env, goal) == pytest.approx(1.0)
+        place(env, b, (bowl1[0] + lift + [0.0, 0.06, 0.0], bowl1[1]))  # 6 cm off: outside
+        assert env.task.step_reward(env, goal) == pytest.approx(0.5)
+    finally:
+        env.close()
+
+
+@pytest.mark.slow
+def test_place_red_in_green_oracle():
+    check_oracle("place-red-in-green", "val")
