@@ -35,7 +35,8 @@ from cliport import checkpoint as ckpt
 __all__ = ["EpisodeResult", "run_episode", "evaluate", "evaluate_run", "best_checkpoint",
            "split_seeds", "select_best", "main", "result_path", "summary_path"]
 
-SPLITS = ("val", "test")
+#: ``train`` scores the demonstrations' own scenes (an overfitting check, never a reported score).
+SPLITS = ("val", "test", "train")
 
 
 @dataclass
@@ -228,7 +229,7 @@ def evaluate(run_dir, task: str, split: str = "val", episodes: int = 100,
     if episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {episodes}")
     if checkpoint is None:
-        checkpoint = "all" if split == "val" else "best"
+        checkpoint = "best" if split == "test" else "all"
     if data_dir is None:
         run_json = run_dir / "run.json"
         data_dir = ckpt.read_json(run_json).get("data_dir") if run_json.is_file() else None
@@ -332,7 +333,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", choices=SPLITS, default="val")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--checkpoint", default=None,
-                   help="best | last | STEP | all (default: all on val, best on test)")
+                   help="best | last | STEP | all (default: best on test, all otherwise)")
     p.add_argument("--workers", type=int, default=1, help="episode worker processes")
     p.add_argument("--data", default=None, help="dataset root (default: the one the run trained on)")
     p.add_argument("--device", default=None)

@@ -47,7 +47,8 @@ LR = 1e-4
 
 def save_steps_for(steps: int, given: Sequence[int] | None = None) -> list[int]:
     """Checkpoint steps of a run of ``steps`` iterations: the given list (or the paper's),
-    truncated to ``steps``, plus ``steps`` itself so the final weights are always saved."""
+    truncated to ``steps``, plus ``steps`` itself so the final weights are always saved.
+    (A step 0 in ``given``, the untrained policy, is saved by :func:`train` before training.)"""
     base = SAVE_STEPS if given is None else given
     out = sorted({int(s) for s in base if 0 < int(s) <= steps} | {int(steps)})
     return out
@@ -406,6 +407,12 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
         policy = build_policy(spec, seed)
         state = None
     policy.to(dev)
+    if dev.type == "cpu":
+        # Denormal floats (below 1.2e-38) make CPU arithmetic up to ~100x slower. Once the
+        # heatmaps sharpen, the softmax over 1.8M place logits underflows into them and the
+        # backward passes slowed from 3.7 to 23 s per step; flushing them to zero changes nothing
+        # a float32 or bf16 loss can show. (Process-wide, like torch.set_num_threads.)
+        torch.set_flush_denormal(True)
     if channels_last:
         policy.to(memory_format=torch.channels_last)
     policy.train()
@@ -435,6 +442,10 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
         ckpt.atomic_write_json(run_dir / "run.json", run_args)
     result = TrainResult(run_dir=run_dir, steps=steps, resumed_from=resume_step,
                          checkpoints=[s for s, _ in existing])
+    if 0 in (save_steps or ()) and latest is None:
+        # Step 0 asked for: the untrained policy, saved before any update (a learning curve's floor).
+        _save(run_dir, 0, policy, optimizer, scaler, dev, dist_info, amp)
+        result.checkpoints.append(0)
     if resume_step >= steps:
         return result
 

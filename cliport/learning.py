@@ -1,0 +1,141 @@
+"""Learning curves: train -> checkpoints at several steps -> score each in the simulator.
+
+:func:`learning_curve` runs one curve: it generates the demonstrations and evaluation scenes
+that are missing, trains ``preset`` on ``task`` with a checkpoint at step 0 (the untrained
+policy, the floor of the curve) and at every step of ``save_steps``, scores every checkpoint on
+the same stored scenes with the evaluator (``cliport.evaluate``), and writes
+
+* ``OUT/curve.jsonl``: one JSON line per checkpoint (step, mean score, success rate, the
+  training loss near that step, the seconds spent training up to it);
+* ``OUT/curve.png``: score against training steps.
+
+Training and evaluation resume (finished checkpoints and scored scenes are not redone), so a
+curve can be extended by calling it again with more steps. ``bench/bench_learning.py`` and
+``cliport quickstart`` use it; :func:`plot_curves` draws several curves into one picture.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Sequence
+
+from cliport import checkpoint as ckpt
+
+__all__ = ["learning_curve", "plot_curves", "read_curve", "ensure_split"]
+
+
+def ensure_split(data_dir: Path, task: str, split: str, n: int, workers: int = 1, progress: bool = True) -> list[int]:
+    """Generate ``task``'s ``split`` up to ``n`` episodes if fewer are stored; its first ``n`` seeds."""
+    from cliport import data
+
+    try:
+        have = len(data.seeds(data_dir, task, split))
+    except (FileNotFoundError, ValueError):
+        have = 0
+    if have < n:
+        data.generate(task, split, n, data_dir, workers=workers, progress=progress)
+    return [int(s) for s in data.seeds(data_dir, task, split)[:n]]
+
+
+def _loss_near(metrics: list[dict], step: int, window: int = 10) -> dict | None:
+    """Mean pick/place loss over the logged steps in ``(step - window, step]``."""
+    rows = [m for m in metrics if step - window < int(m["step"]) <= step]
+    if not rows:
+        return None
+    return {k: sum(float(r[k]) for r in rows) / len(rows) for k in ("pick", "place", "total")}
+
+
+def read_curve(path: str | Path) -> list[dict]:
+    """The records of a ``curve.jsonl``."""
+    return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+
+
+def learning_curve(preset: str | dict, task: str, demos: int, steps: int, out: str | Path, *,
+                   save_steps: Sequence[int], episodes: int = 10, split: str = "val",
+                   overrides: Sequence[str] | None = None, data_dir: str | Path | None = None,
+                   seed: int = 0, batch_size: int = 1, amp: str | None = None, channels_last: bool = False,
+                   eval_workers: int = 1, label: str | None = None, progress: bool = True) -> list[dict]:
+    """Train and score one curve (see the module docstring); returns its records, step 0 first.
+
+    ``split`` is where the checkpoints are scored: ``val`` (the paper's selection split),
+    ``test``, or ``train`` (the demonstrations' own scenes: an overfitting check).
+    """
+    from cliport import evaluate as ev
+    from cliport import train as tr
+
+    out = Path(out)
+    data_dir = Path(data_dir) if data_dir is not None else out / "data"
+    run = out / "run"
+    ensure_split(data_dir, task, "train", demos, progress=progress)
+    ensure_split(data_dir, task, split, episodes, progress=progress)
+
+    saves = sorted({0, *(int(s) for s in save_steps if 0 < int(s) <= steps), int(steps)})
+    t0 = time.perf_counter()
+    result = tr.train(preset, task, demos, steps, run, batch_size=batch_size, overrides=overrides, data_dir=data_dir,
+                      seed=seed, save_steps=saves, amp=amp, channels_last=channels_last, progress=progress,
+                      log_every=1)
+    train_seconds = time.perf_counter() - t0
+    timing_path = out / "train_time.json"
+    timing = ckpt.read_json(timing_path) if timing_path.is_file() else {}
+    if result.losses:  # this call trained: record its pace (a resumed call adds to it)
+        timing = {"seconds": float(timing.get("seconds", 0.0)) + train_seconds,
+                  "steps": int(timing.get("steps", 0)) + len(result.losses)}
+        ckpt.atomic_write_json(timing_path, timing)
+    per_step = timing["seconds"] / timing["steps"] if timing.get("steps") else None
+
+    summary = ev.evaluate(run, task, split, episodes, "all", data_dir=data_dir, workers=eval_workers,
+                          progress=progress)
+    metrics = []
+    metrics_path = run / "metrics.jsonl"
+    if metrics_path.is_file():
+        metrics = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
+    records = []
+    for step_key, score in summary["scores"].items():
+        step = int(step_key)
+        rec = ckpt.read_json(ev.result_path(run, task, split, step))
+        records.append({
+            "label": label or f"{preset if isinstance(preset, str) else 'spec'} {task} n={demos}",
+            "preset": preset if isinstance(preset, str) else None, "task": task, "demos": int(demos),
+            "split": split, "episodes": len(summary["seeds"]), "step": step, "score": float(score),
+            "success_rate": float(rec["success_rate"]), "loss": _loss_near(metrics, step),
+            "train_seconds": None if per_step is None else per_step * step,
+            "overrides": list(overrides or []), "amp": amp, "channels_last": bool(channels_last),
+            "batch_size": int(batch_size), "seed": int(seed),
+        })
+    records.sort(key=lambda r: r["step"])
+    ckpt.atomic_write_bytes(out / "curve.jsonl", "".join(json.dumps(r) + "\n" for r in records).encode())
+    plot_curves([records], out / "curve.png")
+    return records
+
+
+def plot_curves(curves: Sequence[Sequence[dict]], path: str | Path, title: str | None = None) -> Path:
+    """Score against training step, one line per curve (records of :func:`learning_curve`)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.4, 4.0), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    for records in curves:
+        if not records:
+            continue
+        xs = [r["step"] for r in records]
+        ys = [r["score"] for r in records]
+        ax.plot(xs, ys, marker="o", label=f"{records[0]['label']} ({records[0]['episodes']} {records[0]['split']} ep.)")
+    ax.set_xlabel("training steps")
+    ax.set_ylabel("mean score (%)")
+    ax.set_ylim(-5, 105)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    if title:
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    ckpt.atomic_write_bytes(path, buf.getvalue())
+    return path
