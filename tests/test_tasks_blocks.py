@@ -158,3 +158,30 @@ def test_unseen_colors_use_train_colors_in_train_mode():
         assert seen <= set(TRAIN_COLORS)
     finally:
         env.close()
+
+
+def test_bowl_and_hanoi_disks_are_the_originals():
+    """The bowl's walls sit 2.7 cm off its origin like the original mesh (bounds x 0.413-0.536,
+    y -0.054-0.072 for a bowl at (0.5, 0)), 3.5 cm tall; Hanoi disks 3.0 / 3.5 / 4.0 cm outer
+    radius, 1.5 cm hole, 1 cm thick, 0.1 kg each."""
+    from cliport.envs import assets
+
+    env = make("towers-of-hanoi-seq-seen-colors", mode="train")
+    try:
+        env.reset(seed=0)
+        c = env.client
+        bowl = c.loadURDF(assets.path("bowl"), [0.5, 0.0, 0.0], useFixedBase=True)
+        lo, hi = (np.array(v) for v in c.getAABB(bowl))
+        assert np.allclose(lo[:2], (0.413, -0.054), atol=0.006) and np.allclose(hi[:2], (0.536, 0.072), atol=0.006)
+        assert hi[2] - max(lo[2], 0.0) == pytest.approx(0.035, abs=0.003)
+        for i, outer in enumerate((0.030, 0.035, 0.040)):
+            disk = c.loadURDF(assets.path(f"hanoi-disk{i}"), [0.5, 0.3, 0.1])
+            assert c.getDynamicsInfo(disk, -1)[0] == pytest.approx(0.1)
+            shapes = c.getVisualShapeData(disk)
+            radii = [np.hypot(*s[5][:2]) for s in shapes]
+            widths = [s[3][0] for s in shapes]
+            assert np.allclose(np.array(radii) - np.array(widths) / 2, 0.015)  # the hole
+            assert np.allclose(np.array(radii) + np.array(widths) / 2, outer)
+            assert np.allclose([s[3][2] for s in shapes], 0.010)
+    finally:
+        env.close()

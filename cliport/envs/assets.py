@@ -300,16 +300,24 @@ def _plane():
 
 @register("workspace")
 def _workspace():
-    # Visual-only dark plate over the workspace; its top face sits 0.2 mm above z = 0 so that
-    # every camera point on it survives the heightmap's z >= 0 cut despite depth rounding.
-    size = (0.6, 1.2, 0.001)
+    # Visual-only dark plate over the workspace, as the original's plane mesh: one upward-facing
+    # quad (two triangles) whose top sits 0.2 mm above z = 0 so that every camera point on it
+    # survives the heightmap's z >= 0 cut despite depth rounding. A thin box would add a bottom
+    # face 1 mm below the top; under EGL (16-bit depth buffer) that face wins the depth test in
+    # large patches, which darkened and striped the table and emptied 11-13 % of the heightmap.
+    hx, hy, z = 0.3, 0.6, 0.0002
+    mesh = (
+        f"v {-hx} {-hy} {z}\nv {hx} {-hy} {z}\nv {hx} {hy} {z}\nv {-hx} {hy} {z}\n"
+        "vn 0 0 1\nf 1//1 2//1 3//1\nf 1//1 3//1 4//1\n"
+    )
     return {
         "workspace.urdf": single_link(
             "workspace",
-            [visual(box_geometry(size), (0, 0, 0.0002 - size[2] / 2), rgba=(0.2, 0.2, 0.2, 1.0))],
+            [visual('<mesh filename="workspace-plate.obj" scale="1 1 1"/>', rgba=(0.2, 0.2, 0.2, 1.0))],
             mass=0.0,
             inertia=(0, 0, 0),
-        )
+        ),
+        "workspace-plate.obj": mesh,
     }
 
 
@@ -338,21 +346,29 @@ def _small_block_asset():
     return _block("small-block", 0.01, 0.001, 0.5)
 
 
-#: outer radius, wall height and wall thickness of the bowl (footprint 0.12 m with margin)
-BOWL_RADIUS, BOWL_HEIGHT, BOWL_WALL, BOWL_BOTTOM = 0.055, 0.03, 0.005, 0.004
+#: outer radius, wall height, wall and bottom thickness of the bowl: the original bowl mesh is
+#: about 12.3 x 12.6 cm over all (rim 11.5 x 11.8 cm) and 3.5 cm tall
+BOWL_RADIUS, BOWL_HEIGHT, BOWL_WALL, BOWL_BOTTOM = 0.06, 0.035, 0.005, 0.004
+#: where the bowl's centre sits in its own frame: the original's meshes lie 2.7 cm off the
+#: origin that the tasks sample, score and place at (mesh bounds x 0.413-0.536, y -0.054-0.072
+#: for a bowl at (0.5, 0))
+BOWL_OFFSET = (-0.0255, 0.009)
 
 
 @register("bowl")
 def _bowl():
-    """Open bowl: a bottom disc and a ring of 20 wall boxes; origin at the bottom centre."""
+    """Open bowl: a bottom disc and a ring of 20 wall boxes around ``BOWL_OFFSET``; origin on
+    the bottom face, inertial origin (-0.01, 0, 0.02) as the original's."""
+    ox, oy = BOWL_OFFSET
     parts = []
     bottom = cylinder_geometry(BOWL_RADIUS, BOWL_BOTTOM)
-    parts.append(visual(bottom, (0, 0, BOWL_BOTTOM / 2), rgba=WHITE))
-    parts.append(collision(bottom, (0, 0, BOWL_BOTTOM / 2)))
+    parts.append(visual(bottom, (ox, oy, BOWL_BOTTOM / 2), rgba=WHITE))
+    parts.append(collision(bottom, (ox, oy, BOWL_BOTTOM / 2)))
     for size, xyz, rpy in ring_boxes(BOWL_RADIUS - BOWL_WALL, BOWL_RADIUS, 0.0, BOWL_HEIGHT, 20):
+        xyz = (xyz[0] + ox, xyz[1] + oy, xyz[2])
         parts.append(visual(box_geometry(size), xyz, rpy, rgba=WHITE))
         parts.append(collision(box_geometry(size), xyz, rpy))
-    return {"bowl.urdf": single_link("bowl", parts, mass=0.1, friction=1.0, inertia=(2e-4, 2e-4, 3e-4))}
+    return {"bowl.urdf": single_link("bowl", parts, mass=0.1, friction=1.0, inertia=(2e-4, 2e-4, 3e-4), com=(-0.01, 0, 0.02))}
 
 
 @register("stacking-stand")
@@ -367,8 +383,11 @@ def _stacking_stand():
 
 
 HANOI_ROD_RADIUS, HANOI_ROD_LENGTH = 0.005, 0.05
-#: (outer radius, inner radius, thickness) of hanoi disks 0 (smallest, top), 1 and 2
-HANOI_DISKS = ((0.024, 0.0115, 0.014), (0.032, 0.0115, 0.014), (0.040, 0.0115, 0.014))
+#: (outer radius, inner radius, thickness) of hanoi disks 0 (smallest, top), 1 and 2: the
+#: original's disk meshes (3.0 / 3.5 / 4.0 cm, hole radius 1.5 cm, 1 cm thick)
+HANOI_DISKS = ((0.030, 0.015, 0.010), (0.035, 0.015, 0.010), (0.040, 0.015, 0.010))
+#: mass of each disk (kg), as the original's
+HANOI_DISK_MASS = 0.1
 HANOI_SEGMENTS = 6
 
 
@@ -396,7 +415,7 @@ def _hanoi_disk(i: int):
         parts.append(visual(box_geometry(size), xyz, rpy, rgba=WHITE))
     for size, xyz, rpy in ring_boxes(inner, outer, -thick / 2, thick / 2, HANOI_SEGMENTS):
         parts.append(collision(box_geometry(size), xyz, rpy))
-    mass = 0.02 * (i + 1)
+    mass = HANOI_DISK_MASS
     izz = 0.5 * mass * (outer**2 + inner**2)
     return {f"disk{i}.urdf": single_link(f"hanoi-disk{i}", parts, mass=mass, friction=0.5, inertia=(izz / 2, izz / 2, izz))}
 
