@@ -502,3 +502,54 @@ def test_google_variants_load_from_a_user_folder(asset_cache, monkeypatch, tmp_p
                 env.reset(seed=seed)
     finally:
         env.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# the paper's benchmark is the default
+
+
+def test_packing_unseen_shapes_scores_zero_or_one_by_default(asset_cache):
+    """The original sampled one point per shape (its origin), so a step scores 0 or 1 as in the
+    paper's table; ``zone_points="mesh"`` is the partial-credit option."""
+    from cliport.envs.task import apply, invert
+
+    for options, partial in (({}, False), ({"zone_points": "mesh"}, True)):
+        env = _make("packing-unseen-shapes", "test", **options)
+        try:
+            env.reset(seed=3)
+            (goal,) = env.task.goals
+            points, ((zone_pose, zone_size),) = goal.params
+            (body, _), = goal.objs
+            assert (points[body].shape[1] == 1) != partial
+            # the shape's origin just inside the box's edge, most of the shape outside
+            edge = np.array([zone_size[0] / 2 - 0.004, 0.0, 0.01])
+            pos = apply(zone_pose, edge[:, None])[:, 0]
+            env.client.resetBasePositionAndOrientation(body, pos.tolist(), list(zone_pose[1]))
+            score = env.task.step_reward(env, goal)
+            if partial:
+                assert 0.0 < score < 1.0
+            else:
+                assert score == pytest.approx(1.0)
+        finally:
+            env.close()
+
+
+def test_google_objects_drop_as_the_original():
+    """Google objects fall nearly upside down (the original's quaternion product), the built-in
+    stand-ins slightly tilted; both are named options."""
+    from cliport.envs.tasks import make_task
+    from cliport.envs.tasks.packing_objects import TILT, _wfirst_product
+    from cliport.geometry import quat_multiply
+
+    def tilt_from_up(q):  # angle between the body's z axis and the world's
+        x, y, z, w = q
+        return math.degrees(math.acos(np.clip(1 - 2 * (x * x + y * y), -1, 1)))
+
+    for split in ("seen", "unseen"):
+        for kind in ("seq", "group"):
+            assert make_task(f"packing-{split}-google-objects-{kind}").tilt == "original"
+            assert make_task(f"packing-{split}-builtin-objects-{kind}").tilt == "slight"
+    assert make_task("packing-seen-google-objects-seq", tilt="slight").tilt == "slight"
+    yaw = (0.0, 0.0, math.sin(0.3), math.cos(0.3))
+    assert tilt_from_up(_wfirst_product(yaw, TILT)) > 150
+    assert tilt_from_up(quat_multiply(yaw, TILT)) == pytest.approx(20.0, abs=0.1)

@@ -20,7 +20,9 @@ pytest.importorskip("gymnasium")
 from cliport.envs import assets, get_task, make  # noqa: E402
 from cliport.envs.task import ALL_COLORS, COLORS, EVAL_COLORS, TRAIN_COLORS, apply, invert, multiply  # noqa: E402
 from cliport.envs.tasks.align_rope import DIRECTIONS, LENGTH, N_PARTS, AlignRope, bead_targets, square_corners  # noqa: E402
-from cliport.envs.tasks.packing_boxes_pairs import PackingBoxesPairs, color_phrase, split_volume  # noqa: E402
+from cliport.envs.tasks.packing_boxes_pairs import (  # noqa: E402
+    CONTAINER_XY, CONTAINER_Z, PackingBoxesPairs, color_boxes, color_phrase, split_volume,
+)
 from cliport.envs.tasks.separating_piles import ZONE_SIZE, SeparatingPiles  # noqa: E402
 
 VARIANTS = ("seen-colors", "unseen-colors", "full")
@@ -123,6 +125,27 @@ def test_split_volume_partitions_the_container(seed):
     # same generator seed, same split
     again = split_volume(size, np.random.default_rng(seed + 1000), margin=margin, min_dim=min_dim)
     assert len(again) == len(leaves) and all(np.array_equal(a, b) for a, b in zip(again, leaves))
+
+
+def test_packing_boxes_pairs_can_name_an_absent_color_by_default():
+    """The paper's benchmark (the original's coloring): in about 16 % of scenes a named color
+    has no box and the agent must ignore it; ``every_named_color_present=True`` prevents it."""
+    assert PackingBoxesPairs().every_named_color_present is False
+    assert PackingBoxesPairs(every_named_color_present=True).every_named_color_present is True
+    rng = np.random.default_rng(0)
+    lo, hi = CONTAINER_XY
+    missing = {False: 0, True: 0}
+    n = 2000
+    for _ in range(n):
+        size = (lo + rng.random() * (hi - lo), lo + rng.random() * (hi - lo), CONTAINER_Z)
+        leaves = split_volume(size, rng)
+        relevant = ["red", "blue"][: min(2, len(leaves))]
+        for forced in (False, True):
+            colors = color_boxes(relevant, len(leaves), np.random.default_rng(rng.integers(2**32)), forced)
+            assert set(colors) <= set(relevant) and len(colors) == len(leaves)
+            missing[forced] += len(set(colors)) < len(relevant)
+    assert missing[True] == 0
+    assert 0.10 < missing[False] / n < 0.22, missing
 
 
 def test_split_volume_edge_cases():

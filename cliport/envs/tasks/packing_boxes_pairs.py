@@ -63,6 +63,17 @@ def color_phrase(names) -> str:
     raise ValueError(f"expected one or two colors, got {names}")
 
 
+def color_boxes(relevant, n_boxes: int, rng: np.random.Generator, every_named_color_present: bool = False) -> list:
+    """A random one of the ``relevant`` color names for each of ``n_boxes`` boxes (the
+    original's rule, under which a named color can be left without a box); with
+    ``every_named_color_present`` one box is recolored with a color that got none."""
+    colors = [relevant[int(rng.integers(len(relevant)))] for _ in range(n_boxes)]
+    if every_named_color_present and len(set(colors)) < len(relevant):
+        missing = next(c for c in relevant if c not in colors)
+        colors[int(rng.integers(n_boxes))] = missing
+    return colors
+
+
 @register("packing-boxes-pairs-seen-colors", colors="seen")
 @register("packing-boxes-pairs-unseen-colors", colors="unseen")
 @register("packing-boxes-pairs-full", colors="full")
@@ -83,9 +94,10 @@ class PackingBoxesPairs(Task):
     #: ``False`` keeps the original's target, 2.5 cm above it (the leaf centre taken in the
     #: container's centre frame); only the oracle's place height differs
     rest_targets_on_bottom = True
-    #: ``True`` recolors one box when the random coloring left a named color without a box, so
-    #: the instruction never names a color absent from the scene; ``False`` is the original
-    every_named_color_present = True
+    #: ``False`` (the original, the paper's benchmark): each box takes a random one of the named
+    #: colors, so in about 16 % of scenes a named color has no box and the agent must ignore it;
+    #: ``True`` recolors one box in that case, so every named color is present
+    every_named_color_present = False
 
     def __init__(self, mode: str = "train", **options):
         super().__init__(mode, **options)
@@ -107,10 +119,7 @@ class PackingBoxesPairs(Task):
 
         # Relevant boxes: one per leaf; the target is the leaf's slot in the container, the box
         # starts at a random free pose.
-        box_colors = [relevant[int(rng.integers(n_relevant))] for _ in leaves]
-        if self.every_named_color_present and len(set(box_colors)) < n_relevant:
-            missing = next(c for c in relevant if c not in box_colors)
-            box_colors[int(rng.integers(len(leaves)))] = missing
+        box_colors = color_boxes(relevant, len(leaves), rng, self.every_named_color_present)
         objs, targets, points = [], [], {}
         for leaf, color in zip(leaves, box_colors):
             size = leaf[3:] - leaf[:3]

@@ -2,7 +2,8 @@
 {seq,group}, and offline stand-ins with built-in objects.
 
 A brown box of random size (x, y ~ U[0.2, 0.35], z 0.05) is split by a random k-d tree into leaf
-cells of at least 8 cm; one object per leaf is dropped, slightly tilted, at a random free pose,
+cells of at least 8 cm; one object per leaf is dropped at a random free pose (the Google objects
+nearly upside down, as the original's quaternion mix-up did; the built-in ones slightly tilted),
 with a uniform scale taken from its leaf's largest side.
 
 * ``-seq``: distinct names; the first ``num_pack`` objects (1 .. n-1) are named one per step,
@@ -99,8 +100,10 @@ class PackingObjects(Task):
     ``$CLIPORT_GOOGLE_OBJECTS``), ``place_targets`` ("center": every object's target is the box
     centre, as the original; "slots": its own k-d leaf, kept clear of the walls, which packs
     instead of stacking; default: "center" for the Google objects, "slots" for the built-in ones),
-    ``tilt`` ("slight": -20 degrees about x after the random yaw, as the original intended;
-    "original": the original's quaternion product that mixes up component orders), ``scale_factor``
+    ``tilt`` ("original": the original's quaternion product that mixes up component orders, so
+    objects drop nearly upside down; "slight": -20 degrees about x after the random yaw, as the
+    original intended; default: "original" for the Google objects, the paper's benchmark,
+    "slight" for the built-in ones), ``scale_factor``
     (Google meshes: uniform scale = largest leaf side x 5, as the original) and ``builtin_fit``
     (built-in objects: largest extent = largest leaf side x this)."""
 
@@ -114,12 +117,17 @@ class PackingObjects(Task):
     group: bool = False
     objects_dir: str | None = None
     place_targets: str | None = None
-    tilt: str = "slight"
+    tilt: str | None = None
     scale_factor: float = 5.0
     builtin_fit: float = 0.5
     container_xy: tuple = (0.2, 0.35)
     container_height: float = 0.05
     settle_after_load: int = 480
+
+    def __init__(self, mode: str = "train", **options):
+        super().__init__(mode, **options)
+        if self.tilt is None:
+            self.tilt = "original" if self.catalog == "google" else "slight"
 
     def object_names(self) -> tuple[str, ...]:
         return objects.object_names(self.catalog, self.split, self.mode)

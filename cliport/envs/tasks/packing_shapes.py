@@ -4,8 +4,9 @@ brown box (F.4).
 Five distinct shapes lie on the table: shapes 0-13 in train mode, 14-19 in val/test (so the
 evaluation shapes are never seen in training). Only the first one is named; the other four are
 distractors. Colors are random and irrelevant (training colors in train mode, evaluation colors
-otherwise). One action; the 'zone' metric gives credit for the share of the shape's sample points
-inside the box.
+otherwise). One action. As the original (and the paper's numbers), the score is 0 or 1: the
+'zone' metric samples a single point at the shape's origin; ``zone_points="mesh"`` gives
+partial credit for the share of a 2 cm grid over the shape's bounding box inside the box.
 """
 from __future__ import annotations
 
@@ -34,9 +35,10 @@ def shape_points(index: int, spacing: float = 0.02) -> np.ndarray:
 @register("packing-unseen-shapes")  # the paper's name for the same task
 class PackingShapes(Task):
     """Options: ``n_objects`` (5), ``container_xy`` ((0.10, 0.15): range of the box's sides),
-    ``zone_points`` ("mesh": the 2 cm grid over the shape's bounding box; "original": the
-    original's single point at the body origin, from the grid over the visual "dimensions" that
-    PyBullet reports for a mesh, i.e. its scale)."""
+    ``zone_points`` ("original", the default: the original's single point at the body origin,
+    from the grid over the visual "dimensions" that PyBullet reports for a mesh, i.e. its scale,
+    so a step scores 0 or 1; "mesh": partial credit over the 2 cm grid of the shape's bounding
+    box)."""
 
     max_steps = 1
     #: lift, carry and retreat at 0.004 (the core default 0.01 retreats 9 mm per step right after the
@@ -46,7 +48,7 @@ class PackingShapes(Task):
     n_objects: int = 5
     container_xy: tuple = (0.10, 0.15)
     container_height: float = 0.05
-    zone_points: str = "mesh"
+    zone_points: str = "original"
 
     def reset(self, env, rng: np.random.Generator) -> None:
         if self.zone_points not in ("mesh", "original"):
