@@ -8,6 +8,10 @@ wall clock also counts other processes. Run it by hand, never inside tests.
     python bench/bench_sim_kits.py                              # every variant, 10 episodes each
     python bench/bench_sim_kits.py --tasks packing-shapes --episodes 3 --mode train
     CLIPORT_GOOGLE_OBJECTS=/data/google python bench/bench_sim_kits.py --tasks packing-seen-google-objects-seq
+    python bench/bench_sim_kits.py --tasks packing-shapes --task-options '{"primitive_options": {}}'
+
+``--task-options`` (JSON) replaces task options, e.g. the eased ``primitive_options`` (the
+slower carry), to measure the oracle without them.
 """
 from __future__ import annotations
 
@@ -90,25 +94,27 @@ def main(argv=None) -> int:
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--seed0", type=int, default=0)
     parser.add_argument("--renderer", default="auto", choices=("auto", "egl", "tiny"))
+    parser.add_argument("--task-options", default=None, help="JSON object of task options")
     args = parser.parse_args(argv)
+    task_options = json.loads(args.task_options) if args.task_options else None
     _quiet_native_stdout()
 
     from cliport import envs
 
     for task in args.tasks:
         mode = args.mode or DEFAULT_TASKS.get(task, "train")
-        env = envs.make(task, mode, renderer=args.renderer)
+        env = envs.make(task, mode, renderer=args.renderer, task_options=task_options)
         rows = []
         for k in range(args.episodes):
             row = run_episode(env, args.seed0 + k)
             rows.append(row)
-            emit(task=task, mode=mode, renderer=env.renderer, **row)
+            emit(task=task, mode=mode, renderer=env.renderer, task_options=task_options, **row)
         renderer = env.renderer
         env.close()
         wall = sum(r["episode_s"] for r in rows)
         cpu = sum(r["episode_cpu_s"] for r in rows)
         emit(**{
-            "summary": task, "mode": mode, "renderer": renderer, "cpu": cpu_name(),
+            "summary": task, "mode": mode, "renderer": renderer, "cpu": cpu_name(), "task_options": task_options,
             "episodes": len(rows), "successes": sum(r["success"] for r in rows),
             "mean_score": round(sum(r["score"] for r in rows) / max(len(rows), 1), 4),
             "mean_steps": _mean(rows, "steps"),
