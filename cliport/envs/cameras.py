@@ -110,12 +110,19 @@ def _quat_from_euler(roll, pitch, yaw):
 
 _D415_SIZE = (480, 640)
 _D415_INTRINSICS = (450.0, 450.0, 320.0, 240.0)
+# Near and far planes of the D415 cameras. The original used (0.01, 10). PyBullet's EGL plugin
+# renders into a 16-bit depth buffer, where a 1 cm near plane quantises depth on the far half of
+# the table to 1.5-4 mm, more than the plate's 0.2 mm above the heightmap's z >= 0 cut; a 5 cm
+# near plane brings the error under 0.15 mm. TinyRenderer (float depth) gives the same images
+# with either value; from about 7 cm its shadow test darkens the whole table. Nothing comes
+# closer than 0.3 m to a camera.
+_D415_ZRANGE = (0.05, 10.0)
 
 #: The three RealSense D415 cameras (front, left, right) of C.4, noiseless.
 REALSENSE_D415 = (
-    Camera("front", _D415_SIZE, _D415_INTRINSICS, (1.0, 0.0, 0.75), _quat_from_euler(math.pi / 4, math.pi, -math.pi / 2)),
-    Camera("left", _D415_SIZE, _D415_INTRINSICS, (0.0, 0.5, 0.75), _quat_from_euler(math.pi / 4.5, math.pi, math.pi / 4)),
-    Camera("right", _D415_SIZE, _D415_INTRINSICS, (0.0, -0.5, 0.75), _quat_from_euler(math.pi / 4.5, math.pi, 3 * math.pi / 4)),
+    Camera("front", _D415_SIZE, _D415_INTRINSICS, (1.0, 0.0, 0.75), _quat_from_euler(math.pi / 4, math.pi, -math.pi / 2), _D415_ZRANGE),
+    Camera("left", _D415_SIZE, _D415_INTRINSICS, (0.0, 0.5, 0.75), _quat_from_euler(math.pi / 4.5, math.pi, math.pi / 4), _D415_ZRANGE),
+    Camera("right", _D415_SIZE, _D415_INTRINSICS, (0.0, -0.5, 0.75), _quat_from_euler(math.pi / 4.5, math.pi, 3 * math.pi / 4), _D415_ZRANGE),
 )
 
 

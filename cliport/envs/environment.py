@@ -20,7 +20,7 @@ from gymnasium import spaces
 from pybullet_utils import bullet_client
 
 from ..geometry import BOUNDS, IMAGE_SHAPE, TASK_BOUNDS, pix_to_xyz
-from . import assets, cameras, heightmap
+from . import assets, cameras, footprint, heightmap
 from .grippers import END_EFFECTORS
 from .primitives import PRIMITIVES
 from .robot import UR5
@@ -142,6 +142,8 @@ class CliportEnv(gym.Env):
         self._last_obs = None
         self._last_cameras = None
         self._true_image = None
+        self._footprints: dict[int, tuple] = {}
+        self._sources: dict[int, tuple[str, float]] = {}
         self._failure = None
         self._closed = False
 
@@ -174,6 +176,8 @@ class CliportEnv(gym.Env):
         self.object_sizes = {}
         self.object_colors = {}
         self._true_image = None
+        self._footprints = {}
+        self._sources = {}
         self.plane_id = c.loadURDF(assets.path("plane"), [0, 0, -0.001], useFixedBase=True)
         self.workspace_id = c.loadURDF(assets.path("workspace"), [0.5, 0, 0], useFixedBase=True)
         ee_cls = END_EFFECTORS.get(self.task.ee)
@@ -198,6 +202,7 @@ class CliportEnv(gym.Env):
         )
         if color is not None:
             self.set_color(body, color)
+        self._sources[body] = (str(urdf), float(scale))
         self.obj_ids[category].append(body)
         if size is not None:
             self.object_sizes[body] = tuple(float(s) for s in size)
@@ -250,7 +255,8 @@ class CliportEnv(gym.Env):
 
     def get_true_image(self):
         """Privileged top-down view (E.7): ``(color uint8, height float32, mask int32)`` over
-        the task bounds, from the oracle camera; ``mask`` holds body ids."""
+        the task bounds, from the oracle camera; ``mask`` holds body ids (cells no point
+        reaches hold 0)."""
         if self._true_image is None:
             color, depth, seg = cameras.render(self.client, cameras.ORACLE, self._render_flag)
             points = heightmap.world_points(depth, cameras.ORACLE)
@@ -258,6 +264,26 @@ class CliportEnv(gym.Env):
             height, values, _ = heightmap.reconstruct(points, channels, TASK_BOUNDS)
             self._true_image = (values[..., :3].astype(np.uint8), height, values[..., 3].astype(np.int32))
         return self._true_image
+
+    def footprint(self, body: int) -> np.ndarray:
+        """bool [320, 160] over the task bounds: the cells under ``body``'s visual shapes at its
+        current pose, computed from its geometry (``footprint.body_footprint``), never from a
+        rendering, so it is the same under every renderer."""
+        pose = self.client.getBasePositionAndOrientation(body)
+        key = (tuple(pose[0]), tuple(pose[1]))
+        cached = self._footprints.get(body)
+        if cached is None or cached[0] != key or self.client.getNumJoints(body) > 0:
+            urdf, scale = self._sources.get(body, (None, 1.0))
+            cached = (key, footprint.body_footprint(self.client, body, TASK_BOUNDS, urdf=urdf, scale=scale))
+            self._footprints[body] = cached
+        return cached[1]
+
+    def occupied_cells(self) -> np.ndarray:
+        """bool [320, 160]: the cells under any object of the scene (see ``footprint``)."""
+        out = np.zeros(IMAGE_SHAPE, dtype=bool)
+        for body in self.all_object_ids():
+            out |= self.footprint(body)
+        return out
 
     # -- observations ------------------------------------------------------------------------------
 
@@ -396,8 +422,13 @@ class CliportEnv(gym.Env):
                 motion_failed = True
                 self.ee.release()
         settled = self.settle()
-        reward, reward_info = self.task.reward(self)
-        terminated = bool(self.task.done() or motion_failed)
+        if motion_failed:
+            # As the original's timeout: a failed motion ends the episode with reward 0; the
+            # task's reward is not computed (the scene may hold a half-finished motion).
+            reward, reward_info = 0.0, {"step_reward": 0.0, "progress": self.task.progress}
+        else:
+            reward, reward_info = self.task.reward(self)
+        terminated = bool(motion_failed or self.task.done())
         truncated = bool(not terminated and self.steps >= self.task.max_steps)
         obs = self._observe()
         extra = {"settled": settled, "reward": float(reward), **reward_info}

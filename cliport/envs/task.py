@@ -319,11 +319,14 @@ class Task:
 
     def get_random_pose(self, env, size, rng: np.random.Generator):
         """A random free (position, quaternion) for an object of footprint ``size`` (E.7), or
-        ``(None, None)`` when no free space is left."""
-        _, hmap, mask = env.get_true_image()
-        free = np.ones(mask.shape, dtype=bool)
-        for obj in env.all_object_ids():
-            free[mask == obj] = False
+        ``(None, None)`` when no free space is left.
+
+        Free space is every cell of the task bounds that no object's top-down footprint covers,
+        eroded by the object's diagonal (the original's rule). The original read the footprints
+        from the rendered oracle view; they are computed here from the objects' visual geometry
+        (``env.occupied_cells``), so the same seed builds the same scene whatever renderer draws
+        the observations."""
+        free = ~env.occupied_cells()
         free[0, :] = free[:, 0] = free[-1, :] = free[:, -1] = False
         k = int(round(math.sqrt(size[0] ** 2 + size[1] ** 2) / self.pix_size))
         if k > 1:
@@ -333,7 +336,7 @@ class Task:
             return None, None
         cell = int(cells[rng.integers(cells.size)])
         pix = np.unravel_index(cell, free.shape)
-        pos = pix_to_xyz(pix, hmap, self.bounds, self.pix_size)
+        pos = pix_to_xyz(pix, 0.0, self.bounds, self.pix_size)
         pos = np.array([pos[0], pos[1], size[2] / 2.0])
         yaw = rng.random() * 2 * math.pi
         return yaw_pose(pos, yaw)
