@@ -3,7 +3,7 @@
 The pallet (0.3 x 0.25 m) is fixed at (0.5, 0.25, 0.02). A 0.19 m cube of 2 x 3 x 3 boxes with
 1 cm gaps is built on it, each layer turned by a quarter relative to the one below (boxes
 0.09 x 0.0567 x 0.0567 m, random brown shades). The scene is then "depalletized" in random
-order: repeatedly a random pixel among the top 3 cm of the oracle heightmap picks a box, whose
+order: repeatedly a random cell among the top 3 cm of the stack's top-down view picks a box, whose
 pose is stored as its target and which is parked off the table; the reversed order is the order
 the boxes come back in. Whenever no box is left in the half y in [-0.5, 0] of the workspace, the
 next one appears at (0.5, -0.25, 0.1) with a random yaw, followed by 480 settling steps (also
@@ -20,7 +20,8 @@ import math
 import numpy as np
 
 from .. import assets, assets_ravens
-from ..task import Task, box_points, multiply, yaw_pose
+from ...geometry import IMAGE_SHAPE, PIXEL_SIZE, TASK_BOUNDS
+from ..task import Task, apply, box_points, invert, multiply, yaw_pose
 from . import register
 from .align_box_corner import random_brown
 
@@ -57,6 +58,32 @@ def stack_layout():
     return out
 
 
+def top_view(env, bodies, sizes):
+    """Top-down view of the boxes ``bodies`` from their poses and sizes: ``(height, owner)`` over
+    the heightmap cells (cell centres), the top face height of the highest box over each cell
+    and its body id (0 where none). The original read the oracle camera's heightmap and mask;
+    computing it from the geometry gives the same cells under every renderer."""
+    rows, cols = IMAGE_SHAPE
+    u, v = np.mgrid[0:rows, 0:cols]
+    world = np.stack([
+        TASK_BOUNDS[0, 0] + (v.ravel() + 0.5) * PIXEL_SIZE,
+        TASK_BOUNDS[1, 0] + (u.ravel() + 0.5) * PIXEL_SIZE,
+        np.zeros(u.size),
+    ])
+    height = np.zeros(u.size)
+    owner = np.zeros(u.size, dtype=np.int64)
+    for body in bodies:
+        pose = env.pose(body)
+        size = sizes[body]
+        local = apply(invert(pose), world)
+        under = (np.abs(local[0]) <= size[0] / 2) & (np.abs(local[1]) <= size[1] / 2)
+        top = pose[0][2] + size[2] / 2
+        higher = under & (top > height)
+        height[higher] = top
+        owner[higher] = body
+    return height.reshape(rows, cols), owner.reshape(rows, cols)
+
+
 @register("palletizing-boxes")
 class PalletizingBoxes(Task):
     max_steps = 30
@@ -79,19 +106,18 @@ class PalletizingBoxes(Task):
         targets: dict[int, tuple] = {}
         order: list[int] = []
         left = [b for b, _ in objs]
-        sizes = dict(zip((b for b, _ in objs), (size for size, _ in stack_layout())))
+        sizes = dict(zip(left, (size for size, _ in stack_layout())))
         while left:
-            _, height, mask = env.get_true_image()
+            height, owner = top_view(env, left, sizes)
             top = np.argwhere(height > np.max(height) - 0.03)
             u, v = top[int(math.floor(rng.random() * len(top)))]
-            body = int(mask[u, v])
-            if body in left:
-                pos, rot = env.pose(body)
-                park = (PARK_X0 + PARK_DX * len(order), PARK_Y, sizes[body][2] / 2)
-                self._move(env, body, (np.asarray(park), rot))
-                order.append(body)
-                targets[body] = (pos, rot)
-                left.remove(body)
+            body = int(owner[u, v])
+            pos, rot = env.pose(body)
+            park = (PARK_X0 + PARK_DX * len(order), PARK_Y, sizes[body][2] / 2)
+            self._move(env, body, (np.asarray(park), rot))
+            order.append(body)
+            targets[body] = (pos, rot)
+            left.remove(body)
         order.reverse()
         self.to_spawn = order
 
@@ -107,7 +133,6 @@ class PalletizingBoxes(Task):
     def _move(env, body, pose) -> None:
         env.client.resetBasePositionAndOrientation(body, [float(x) for x in pose[0]], [float(x) for x in pose[1]])
         env.client.resetBaseVelocity(body, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
-        env._true_image = None  # the oracle view is cached until the scene changes
 
     def reward(self, env):
         reward, info = super().reward(env)
