@@ -1,0 +1,26 @@
+"""Bring in what people already have: the original code's released checkpoints and datasets.
+
+Both are pickles; they are read with :mod:`cliport.convert.unpickle`, which never runs
+pickled code.
+"""
+from cliport.convert.unpickle import (
+    DamagedFileError,
+    LazyTensor,
+    Placeholder,
+    UnsafePickleError,
+    read_torch_checkpoint,
+    restricted_load,
+    restricted_loads,
+)
+
+__all__ = [
+    "DamagedFileError", "LazyTensor", "Placeholder", "UnsafePickleError",
+    "read_torch_checkpoint", "restricted_load", "restricted_loads", "convert_checkpoint",
+]
+
+
+def convert_checkpoint(*args, **kwargs):
+    """See :func:`cliport.convert.checkpoint.convert_checkpoint`."""
+    from cliport.convert.checkpoint import convert_checkpoint as run
+
+    return run(*args, **kwargs)

@@ -1,0 +1,21 @@
+"""``cliport convert SOURCE-KIND ...``: each kind lives in its own module."""
+from __future__ import annotations
+
+import importlib
+import sys
+
+KINDS = {
+    "original-checkpoint": ("cliport.convert.checkpoint:main", "a released CLIPort .ckpt -> a run folder"),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help") or argv[0] not in KINDS:
+        lines = ["usage: cliport convert KIND ARGS", "", "kinds:"]
+        lines += [f"  {k:<20} {h}" for k, (_, h) in KINDS.items()]
+        ok = bool(argv) and argv[0] in ("-h", "--help", "help")
+        print("\n".join(lines), file=sys.stdout if ok else sys.stderr)
+        return 0 if ok else 2
+    module, func = KINDS[argv[0]][0].split(":")
+    return int(getattr(importlib.import_module(module), func)(argv[1:]) or 0)

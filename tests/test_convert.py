@@ -1,0 +1,401 @@
+"""cliport convert original-checkpoint: the restricted unpickler and the key mapping.
+
+The synthetic checkpoints are written in the released agents' exact layout (keys, shapes and
+dtypes from ``tests/data/original_checkpoints/*.tsv.gz``) with a Lightning-like top level.
+"""
+from __future__ import annotations
+
+import gzip
+import json
+import os
+import pickle
+import sys
+import types
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cliport.convert.checkpoint import (
+    LAYOUTS,
+    ConversionError,
+    clip_encoder_key,
+    detect_preset,
+    map_key,
+)
+from cliport.convert.unpickle import (
+    DamagedFileError,
+    LazyTensor,
+    Placeholder,
+    UnsafePickleError,
+    read_torch_checkpoint,
+    restricted_loads,
+    to_plain,
+)
+
+DATA = Path(__file__).parent / "data" / "original_checkpoints"
+
+
+def read_layout(name: str) -> list[tuple[str, tuple[int, ...], torch.dtype]]:
+    rows = []
+    with gzip.open(DATA / f"{name}.tsv.gz", "rt") as f:
+        for line in f:
+            if line.startswith("#") or not line.strip():
+                continue
+            key, shape, dtype = line.rstrip("\n").split("\t")
+            dims = () if shape == "scalar" else tuple(int(x) for x in shape.split("x"))
+            rows.append((key, dims, getattr(torch, dtype)))
+    return rows
+
+
+# ----------------------------------------------------------------------------- fake foreign classes
+
+
+def _fake_module(name: str) -> types.ModuleType:
+    """A module that exists only while a test pickles its classes (the reader must never need it)."""
+    mod = types.ModuleType(name)
+    sys.modules[name] = mod
+    return mod
+
+
+@pytest.fixture
+def foreign_classes():
+    names = ["pytorch_lightning", "pytorch_lightning.callbacks", "pytorch_lightning.callbacks.model_checkpoint",
+             "omegaconf", "omegaconf.dictconfig", "omegaconf.nodes", "somepkg", "somepkg.things"]
+    saved = {n: sys.modules.get(n) for n in names}
+    mods = {n: _fake_module(n) for n in names}
+
+    class ModelCheckpoint:
+        pass
+
+    class DictConfig:
+        def __init__(self, content):
+            self.__dict__["_content"] = content
+            self.__dict__["_metadata"] = {"flags": None}
+
+    class AnyNode:
+        def __init__(self, val):
+            self._val = val
+
+    class Thing:
+        def __init__(self):
+            self.x = 3
+
+    for cls, mod in ((ModelCheckpoint, "pytorch_lightning.callbacks.model_checkpoint"),
+                     (DictConfig, "omegaconf.dictconfig"), (AnyNode, "omegaconf.nodes"), (Thing, "somepkg.things")):
+        cls.__module__ = mod
+        cls.__qualname__ = cls.__name__
+        setattr(mods[mod], cls.__name__, cls)
+    yield types.SimpleNamespace(ModelCheckpoint=ModelCheckpoint, DictConfig=DictConfig, AnyNode=AnyNode, Thing=Thing)
+    for n, m in saved.items():
+        if m is None:
+            sys.modules.pop(n, None)
+        else:
+            sys.modules[n] = m
+
+
+def _forget(names=("pytorch_lightning", "omegaconf", "somepkg")):
+    for n in list(sys.modules):
+        if n.split(".")[0] in names:
+            del sys.modules[n]
+
+
+def lightning_top_level(state_dict, fc, agent="cliport"):
+    return {
+        "epoch": 3,
+        "global_step": 1000,
+        "pytorch-lightning_version": "1.0.3",
+        "state_dict": state_dict,
+        "callbacks": {fc.ModelCheckpoint: {"best_model_score": torch.tensor(0.25), "dirpath": "/x/checkpoints"}},
+        "optimizer_states": [{"state": {0: {"step": 1000, "exp_avg": torch.zeros(3)}},
+                              "param_groups": [{"lr": 1e-4, "params": [0]}]}],
+        "lr_schedulers": [],
+        "hyper_parameters": fc.DictConfig({"train": fc.DictConfig({"agent": fc.AnyNode(agent)})}),
+    }
+
+
+# ----------------------------------------------------------------------------- the unpickler
+
+
+def test_tensors_views_dtypes_and_placeholders(tmp_path, foreign_classes):
+    fc = foreign_classes
+    base = torch.arange(24, dtype=torch.float32).reshape(4, 6)
+    obj = {
+        "state_dict": OrderedDict([
+            ("w", base), ("view", base[1:, ::2]), ("t", base.t()), ("half", torch.randn(5, generator=torch.Generator().manual_seed(0)).half()),
+            ("long", torch.tensor(7)), ("flag", torch.tensor([True, False])),
+            ("param", torch.nn.Parameter(torch.ones(2, 2))), ("bf", torch.full((3,), 1.5, dtype=torch.bfloat16)),
+        ]),
+        "callbacks": {fc.ModelCheckpoint: {"k": 1}},
+        "thing": fc.Thing(),
+        "hp": fc.DictConfig({"lr": 1e-4}),
+        "misc": {"s": {1, 2}, "fs": frozenset({3}), "c": 1 + 2j, "b": b"\x00\x01", "t": (1, "a", None)},
+    }
+    path = tmp_path / "small.ckpt"
+    torch.save(obj, path)
+    _forget()
+    with read_torch_checkpoint(path) as ck:
+        sd = ck.obj["state_dict"]
+        assert all(isinstance(v, LazyTensor) for v in sd.values())
+        for key, value in obj["state_dict"].items():
+            got = sd[key].load()
+            assert got.dtype == value.dtype and tuple(got.shape) == tuple(value.shape), key
+            assert torch.equal(got, value.detach()), key
+        (cb_key,) = ck.obj["callbacks"]
+        assert isinstance(cb_key, type) and issubclass(cb_key, Placeholder)
+        assert cb_key._qualified == "pytorch_lightning.callbacks.model_checkpoint.ModelCheckpoint"
+        thing = ck.obj["thing"]
+        assert isinstance(thing, Placeholder) and thing._state == {"x": 3}
+        assert to_plain(ck.obj["hp"])["state"]["_content"] == {"lr": 1e-4}
+        assert ck.obj["misc"] == obj["misc"]
+        assert "somepkg.things.Thing" in ck.placeholders
+    # Reading imported none of the foreign modules.
+    assert not any(n.split(".")[0] in ("pytorch_lightning", "omegaconf", "somepkg") for n in sys.modules)
+
+
+class _CallsSystem:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+class _CallsEval:
+    def __reduce__(self):
+        return (eval, ("1 + 1",))
+
+
+class _CallsPopen:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        import subprocess
+
+        return (subprocess.Popen, (["touch", str(self.marker)],))
+
+
+@pytest.mark.parametrize("make, name", [
+    (lambda m: _CallsSystem(m), "system"), (lambda m: _CallsEval(), "builtins.eval"),
+    (lambda m: _CallsPopen(m), "subprocess.Popen"),
+])
+def test_a_pickle_that_calls_code_is_refused(tmp_path, make, name):
+    marker = tmp_path / "ran"
+    path = tmp_path / "evil.ckpt"
+    torch.save({"state_dict": {"w": torch.zeros(2)}, "hyper_parameters": make(marker)}, path)
+    with pytest.raises(UnsafePickleError) as err:
+        read_torch_checkpoint(path)
+    assert name in str(err.value) and str(path) in str(err.value) and "refused" in str(err.value)
+    assert not marker.exists()
+    # The same through the conversion command: a clear error, exit code 1.
+    from cliport.convert.checkpoint import main
+
+    assert main([str(path), "--out", str(tmp_path / "out")]) == 1
+    assert not (tmp_path / "out" / "checkpoints").exists()
+
+
+def test_plain_pickles_of_numpy_data():
+    arr = np.arange(12, dtype=np.float32).reshape(3, 4)
+    data = {"a": arr, "f": np.asfortranarray(arr), "u": np.zeros((2, 2), np.uint8), "s": np.float64(2.5),
+            "i": np.int32(4), "l": [1, "x", (2.0, None)], "big": np.dtype(">i4").type(5)}
+    for protocol in (2, 4, 5):
+        got = restricted_loads(pickle.dumps(data, protocol=protocol))
+        for k in ("a", "f", "u"):
+            np.testing.assert_array_equal(got[k], data[k])
+            assert got[k].dtype == data[k].dtype
+        assert got["s"] == 2.5 and got["i"] == 4 and got["l"] == [1, "x", (2.0, None)] and got["big"] == 5
+    with pytest.raises(UnsafePickleError, match="posix.system|nt.system"):
+        restricted_loads(pickle.dumps(_CallsSystem("/nonexistent/x")))
+
+
+@pytest.mark.parametrize("keep", [0.5, 0.98, 20])
+def test_a_truncated_file_names_itself(tmp_path, keep):
+    path = tmp_path / "model.ckpt"
+    torch.save({"state_dict": {"w": torch.randn(64, 64, generator=torch.Generator().manual_seed(1))}}, path)
+    data = path.read_bytes()
+    cut = int(len(data) * keep) if keep < 1 else keep
+    path.write_bytes(data[:cut])
+    with pytest.raises(DamagedFileError) as err:
+        with read_torch_checkpoint(path) as ck:
+            ck.obj["state_dict"]["w"].load()
+    assert str(path) in str(err.value)
+    assert "truncated" in str(err.value) or "damaged" in str(err.value)
+
+
+def test_not_a_checkpoint(tmp_path):
+    path = tmp_path / "notes.ckpt"
+    path.write_text("hello")
+    with pytest.raises(DamagedFileError, match="not a PyTorch zip checkpoint"):
+        read_torch_checkpoint(path)
+    with pytest.raises(FileNotFoundError, match="missing.ckpt"):
+        read_torch_checkpoint(tmp_path / "missing.ckpt")
+
+
+# ----------------------------------------------------------------------------- the key mapping
+
+
+@pytest.mark.parametrize("preset", ["cliport", "cliport_nolang", "clip_only"])
+def test_every_released_key_has_one_place(preset):
+    rows = read_layout(preset)
+    layout = LAYOUTS[preset]
+    assert detect_preset([k for k, _, _ in rows]) == preset
+    targets, clip = {}, {}
+    for key, _, _ in rows:
+        where = map_key(layout, key)
+        assert where is not None, key
+        if where[0] == "policy":
+            assert where[1] not in targets, f"{key} and {targets.get(where[1])} both map to {where[1]}"
+            targets[where[1]] = key
+        else:
+            fcn, suffix = where[1].split("|")
+            clip.setdefault(fcn, set()).add(clip_encoder_key(suffix))
+    assert len(clip) == 3 and all(len(s) == 489 for s in clip.values())
+    assert len({frozenset(s) for s in clip.values()}) == 1
+
+
+def test_rn50_bert_is_refused_with_the_reason():
+    keys = [k for k, _, _ in read_layout("rn50_bert")]
+    with pytest.raises(ConversionError, match="stages 1-3"):
+        detect_preset(keys)
+
+
+def test_agent_name_from_omegaconf_hyper_parameters(tmp_path, foreign_classes):
+    fc = foreign_classes
+    path = tmp_path / "hp.ckpt"
+    torch.save(lightning_top_level({}, fc, agent="clip_lingunet_transporter"), path)
+    _forget()
+    with read_torch_checkpoint(path) as ck:
+        # The keys would say cliport; the recorded agent name wins.
+        assert detect_preset(["attention.attn_stream_two.clip_rn50.x", "attention.attn_stream_two.lang_proj1.weight"],
+                             ck.obj["hyper_parameters"]) == "clip_only"
+
+
+# ----------------------------------------------------------------------------- full layouts (slow)
+
+
+def _make(shape, dtype, g, key):
+    if dtype == torch.int64:
+        return torch.randint(0, 1000, shape, generator=g, dtype=torch.int64)
+    if key.endswith("running_var"):
+        return (torch.rand(shape, generator=g) + 0.5).to(dtype)
+    return (torch.randn(shape, generator=g) * 0.02).to(dtype)
+
+
+def write_synthetic(path: Path, preset: str, fc, *, drift_fcn: str | None = None, seed: int = 0) -> None:
+    """A checkpoint in the released layout; with ``drift_fcn`` that stream's CLIP copy has other
+    BatchNorm running means (as the original's training left them)."""
+    g = torch.Generator().manual_seed(seed)
+    clip_values: dict[str, torch.Tensor] = {}
+    state = OrderedDict()
+    for key, shape, dtype in read_layout(preset):
+        if ".clip_rn50." in key:
+            fcn, suffix = key.split(".clip_rn50.")
+            if suffix not in clip_values:
+                clip_values[suffix] = _make(shape, dtype, g, key)
+            value = clip_values[suffix].clone()
+            if fcn == drift_fcn and suffix.endswith("running_mean"):
+                value += 0.125
+        else:
+            value = _make(shape, dtype, g, key)
+        state[key] = value
+    torch.save(lightning_top_level(state, fc, agent={"cliport": "cliport", "clip_only": "clip_lingunet_transporter",
+                                                     "cliport_nolang": "two_stream_clip_unet_lat_transporter"}[preset]),
+               path)
+    del state, clip_values
+
+
+def _check_converted(src: Path, folder: Path, preset: str, drift_fcn: str | None) -> None:
+    import cliport
+    from safetensors.torch import load_file
+
+    layout = LAYOUTS[preset]
+    policy = cliport.load(folder)
+    ours = policy.state_dict()
+    clip_file = load_file(str(folder / "clip_rn50.safetensors"))
+    checked = set()
+    first_copy = sorted(p for p, kind in layout.fcns.values() if kind == "semantic")[0]
+    with read_torch_checkpoint(src) as ck:
+        for key, lazy in ck.obj["state_dict"].items():
+            kind, where = map_key(layout, key)
+            written = lazy.load()
+            if kind == "policy":
+                assert torch.equal(ours[where], written), key
+                checked.add(where)
+                continue
+            fcn, suffix = where.split("|")
+            if fcn == first_copy:  # the CLIP file holds the first stream's copy
+                assert torch.equal(clip_file[clip_encoder_key(suffix)], written), key
+            if drift_fcn is not None and suffix.startswith("visual."):
+                target = f"{fcn}.vision.{clip_encoder_key(suffix)}"
+                assert torch.equal(ours[target], written), key
+                checked.add(target)
+    assert checked == set(ours)  # every tensor of the converted policy came from the file
+
+
+@pytest.mark.slow
+def test_full_cliport_layout_with_drifted_batchnorm(tmp_path, foreign_classes):
+    """The cliport layout (three CLIP copies, one with drifted BatchNorm statistics) through the
+    CLI; every tensor of the converted policy equals the one written."""
+    from cliport.cli import main
+
+    src = tmp_path / "multi-language-conditioned-cliport-n1000-train" / "last.ckpt"
+    src.parent.mkdir()
+    write_synthetic(src, "cliport", foreign_classes, drift_fcn="transport.query_stream_two")
+    _forget()
+    out = tmp_path / "run"
+    assert main(["convert", "original-checkpoint", str(src), "--out", str(out), "--data", "/data"]) == 0
+    report = json.loads((out / "conversion.json").read_text())
+    assert report["preset"] == "cliport" and report["clip"]["copies"] == 3
+    assert report["clip"]["drifted_buffers"] and all(k.endswith("running_mean") for k in report["clip"]["drifted_buffers"])
+    assert "place.resample=original" in report["switches"] and "place.rotation=kornia" in report["switches"]
+    assert "streams.semantic.vision.bn_stats=update" in report["switches"]
+    assert set(report["not_converted"]) >= {"epoch", "global_step", "callbacks", "optimizer_states", "lr_schedulers",
+                                            "hyper_parameters", "pytorch-lightning_version"}
+    folder = out / "checkpoints" / "step-0001000"
+    from cliport import checkpoint as ckpt
+
+    ckpt.verify(folder)
+    assert ckpt.resolve(out, "last") == [(1000, folder)]
+    spec = json.loads((folder / "spec.json").read_text())["spec"]
+    assert spec["place"]["resample"] == "original" and spec["place"]["rotation"] == "kornia"
+    assert spec["streams"]["semantic"]["vision"]["precision"] == "fp16"
+    assert json.loads((out / "run.json").read_text())["data_dir"] == "/data"
+    _check_converted(src, folder, "cliport", "transport.query_stream_two")
+
+
+@pytest.mark.slow
+def test_full_clip_only_layout_identical_copies_stored_once(tmp_path, foreign_classes):
+    from cliport.convert.checkpoint import convert_checkpoint
+
+    src = tmp_path / "clip_only.ckpt"
+    write_synthetic(src, "clip_only", foreign_classes, seed=1)
+    _forget()
+    folder = convert_checkpoint(src, tmp_path / "run", precision="fp32")
+    report = json.loads((tmp_path / "run" / "conversion.json").read_text())
+    assert report["preset"] == "clip_only" and report["clip"]["drifted_buffers"] == []
+    assert not any("bn_stats" in s for s in report["switches"])
+    # The CLIP weights are not in the policy's own weights: one shared frozen copy from the file.
+    from safetensors import safe_open
+
+    with safe_open(str(folder / "weights.safetensors"), "pt") as f:
+        assert not any("visual" in k for k in f.keys())
+    _check_converted(src, folder, "clip_only", None)
+
+
+@pytest.mark.slow
+def test_cliport_nolang_layout_maps_onto_the_preset():
+    import cliport
+
+    policy = cliport.create_policy("cliport_nolang", ["streams.semantic.vision.weights=null"])
+    ours = {k: tuple(v.shape) for k, v in policy.state_dict().items()}
+    layout = LAYOUTS["cliport_nolang"]
+    mapped = {}
+    for key, shape, _ in read_layout("cliport_nolang"):
+        kind, where = map_key(layout, key)
+        if kind == "policy":
+            assert ours.get(where) == shape, (key, where)
+            mapped[where] = key
+    assert set(mapped) == set(ours)
