@@ -17,7 +17,7 @@ pytest.importorskip("pybullet")
 pytest.importorskip("gymnasium")
 
 from cliport.envs import assets, assets_ravens, get_task, make  # noqa: E402
-from cliport.envs.task import COLORS, apply, invert, multiply, yaw_pose  # noqa: E402
+from cliport.envs.task import COLORS, apply, invert, yaw_pose  # noqa: E402
 from cliport.geometry import PIXEL_SIZE, TASK_BOUNDS, yaw_from_quat  # noqa: E402
 
 ORACLE_EPISODES = int(os.environ.get("CLIPORT_ORACLE_EPISODES", "2"))
@@ -358,7 +358,7 @@ def test_align_box_corner_scene_reward_and_visibility():
 
 @pytest.mark.slow
 def test_align_box_corner_oracle():
-    check_oracle("align-box-corner", "test")
+    check_oracle("align-box-corner", "val")
 
 
 # ---------------------------------------------------------------------------------------------
