@@ -33,7 +33,7 @@ import numpy as np
 from cliport import checkpoint as ckpt
 
 __all__ = ["EpisodeResult", "run_episode", "evaluate", "evaluate_run", "best_checkpoint",
-           "split_seeds", "select_best", "main", "result_path", "summary_path"]
+           "split_seeds", "select_best", "main", "result_path", "summary_path", "dataset_renderer"]
 
 #: ``train`` scores the demonstrations' own scenes (an overfitting check, never a reported score).
 SPLITS = ("val", "test", "train")
@@ -63,6 +63,31 @@ def split_seeds(data_dir: str | os.PathLike, task: str, split: str, n: int) -> l
         raise ValueError(f"{where}: the {split} split of {task} has {len(seeds)} stored episodes, "
                          f"{n} were requested (generate more with `cliport demos`)")
     return seeds[:n]
+
+
+def dataset_renderer(data_dir: str | os.PathLike, task: str, split: str) -> str:
+    """The renderer to evaluate ``task``'s ``split`` with: the one recorded in the manifests of
+    its train split (what the policy learned from) and of ``split``. Different recorded
+    renderers are an error; datasets that record none give a loud warning and 'auto'."""
+    import warnings
+
+    from cliport import data
+
+    found = {}
+    for s in dict.fromkeys(("train", split)):
+        folder = data.split_dir(data_dir, task, s)
+        if (folder / "manifest.json").is_file():
+            found[s] = (folder / "manifest.json", data.load_manifest(folder).get("renderer"))
+    recorded = {r for _, r in found.values() if r is not None}
+    if len(recorded) > 1:
+        raise ValueError("the datasets were rendered with different renderers: "
+                         + ", ".join(f"{path} field 'renderer' = {r!r}" for path, r in found.values()))
+    if not recorded:
+        warnings.warn(f"{task}: the dataset manifests ({', '.join(str(p) for p, _ in found.values()) or 'none'}) record "
+                      "no renderer; evaluating with the default one, whose images may differ from the training data's",
+                      stacklevel=2)
+        return "auto"
+    return recorded.pop()
 
 
 def goal_image(data_dir: str | os.PathLike, task: str, split: str, seed: int) -> np.ndarray:
@@ -147,7 +172,12 @@ def _run_seeds(folder: Path, task: str, split: str, seeds: Sequence[int], data_d
 
     if policy is None:
         policy = _load_policy(folder, device)
-    env = envs.make(task, mode=split)
+    renderer = dataset_renderer(data_dir, task, split)
+    try:  # the dataset's renderer, never silently another one (images differ between renderers)
+        env = envs.make(task, mode=split, renderer=renderer)
+    except RuntimeError as e:
+        raise ValueError(f"{task}: the dataset was rendered with {renderer!r}, which cannot be used here ({e}); "
+                         "evaluate where it loads, or with a dataset rendered by an available renderer") from None
     try:
         out = []
         for seed in seeds:
