@@ -50,7 +50,10 @@ def describe(source, overrides=None) -> dict:
         # download, while the printed spec keeps the real one.
         vocab = Path(folder) / "vocab.txt"
         vocab.write_text("\n".join(["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]", "the", "a"]) + "\n")
-        offline = without_pretrained(spec)
+        # Weights are cleared in the resolved spec, so encoders whose weights are only a default
+        # (``text: {type: distilbert}``) are counted offline too. Tokenizers of the other text
+        # encoders are loaded on first use, so counting needs none.
+        offline = without_pretrained(resolved)
         for node in _typed_nodes(offline):
             if node.get("type") == "distilbert":
                 node["tokenizer"] = str(vocab)

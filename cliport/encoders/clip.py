@@ -75,7 +75,13 @@ def _is_torchscript(path: str) -> bool:
 def _create(pretrained: str | None) -> nn.Module:
     import open_clip
 
-    return open_clip.create_model(CLIP_MODEL_NAME, pretrained=pretrained, device="cpu", precision="fp32")
+    from .backbone import quiet_logger, report_once
+
+    if pretrained is None:
+        report_once(("open_clip", CLIP_MODEL_NAME), f"open_clip {CLIP_MODEL_NAME}: random initialisation")
+    # open_clip logs a warning for every random init ("Model initialized randomly"); say it once instead
+    with quiet_logger("open_clip"):
+        return open_clip.create_model(CLIP_MODEL_NAME, pretrained=pretrained, device="cpu", precision="fp32")
 
 
 def _load_torchscript(path: str) -> nn.Module:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import urllib.error
+import warnings
 from typing import Literal
 
 import torch
@@ -19,7 +20,7 @@ from torch import nn
 
 from cliport.registry import VISION_ENCODERS, SpecError
 
-from .clip import CLIP_MEAN, CLIP_STD, _check_rgb
+from .clip import _check_rgb
 from .shared import (
     FrozenHolder,
     WeightsNotFoundError,
@@ -131,9 +132,13 @@ class ImageNetRN50(FrozenHolder):
     """torchvision ResNet50 trunk: ``[stem (after maxpool), layer1, layer2, layer3, layer4]`` at
     strides 4, 4, 8, 16, 32 with :attr:`out_channels` ``[64, 256, 512, 1024, 2048]``.
 
-    ``normalization`` picks :attr:`mean`/:attr:`std`: ``imagenet`` (the statistics the weights
-    were trained with) or ``clip`` (what the original code fed this network). ``bn_stats:
-    update`` reproduces the original's BatchNorm statistics drift (see ``clip_rn50``).
+    :attr:`mean`/:attr:`std` are ImageNet's (the statistics the weights were trained with); the
+    stream's ``normalize`` option decides what the input is normalised with (``rn50_bert`` uses
+    ``clip``, what the original fed this network; ``encoder`` uses these). ``normalization`` is
+    accepted only so that specs saved before it was removed still load: it never had an effect
+    and is ignored (with a warning). ``bn_stats: update`` reproduces the original's BatchNorm
+    statistics drift (see ``clip_rn50``). The same network is ``torchvision`` with
+    ``model: resnet50``.
     """
 
     validate_spec = staticmethod(_validate)
@@ -143,15 +148,18 @@ class ImageNetRN50(FrozenHolder):
         *,
         weights: str | None = "IMAGENET1K_V1",
         frozen: bool = True,
-        normalization: Literal["imagenet", "clip"] = "imagenet",
+        normalization: Literal["imagenet", "clip"] | None = None,
         bn_stats: Literal["frozen", "update"] = "frozen",
     ):
         super().__init__()
         self.weights = weights
         self.frozen = frozen
-        self.normalization = normalization
         self.bn_stats = bn_stats
-        self.mean, self.std = (IMAGENET_MEAN, IMAGENET_STD) if normalization == "imagenet" else (CLIP_MEAN, CLIP_STD)
+        if normalization is not None:
+            warnings.warn(
+                f"{spec_option_path('normalization')} is ignored (it never changed the input statistics); the input "
+                f"normalisation is the stream's 'normalize' option (clip, imagenet or encoder)", UserWarning, stacklevel=2)
+        self.mean, self.std = IMAGENET_MEAN, IMAGENET_STD
         if frozen and bn_stats == "frozen":
             enum = _weights_enum(weights) if weights is not None and not os.path.isfile(weights) else None
             source = ("name", enum.name) if enum is not None else source_id(weights)
@@ -183,5 +191,4 @@ class ImageNetRN50(FrozenHolder):
         return [f.float() for f in feats]
 
     def extra_repr(self) -> str:
-        return (f"weights={self.weights!r}, frozen={self.frozen}, normalization={self.normalization!r}, "
-                f"bn_stats={self.bn_stats!r}")
+        return f"weights={self.weights!r}, frozen={self.frozen}, bn_stats={self.bn_stats!r}"

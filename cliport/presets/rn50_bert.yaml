@@ -4,3 +4,4 @@ streams:
   semantic:
     vision: {type: imagenet_rn50, weights: IMAGENET1K_V1}
     text: {type: distilbert, weights: distilbert-base-uncased}
+    normalize: clip   # the original fed the ImageNet ResNet50 CLIP-normalised RGB
