@@ -46,6 +46,14 @@ def _loss_near(metrics: list[dict], step: int, window: int = 10) -> dict | None:
     return {k: sum(float(r[k]) for r in rows) / len(rows) for k in ("pick", "place", "total")}
 
 
+def cliport_goal_kind(preset: str | dict, overrides: Sequence[str] | None = None) -> str:
+    """The goal kind (``language``, ``image`` or ``none``) of a preset's resolved spec."""
+    import cliport
+
+    spec = cliport.load_spec(preset, list(overrides or [])) if overrides else cliport.load_spec(preset)
+    return spec.get("goal", "language")
+
+
 def read_curve(path: str | Path) -> list[dict]:
     """The records of a ``curve.jsonl``."""
     return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
@@ -55,11 +63,13 @@ def learning_curve(preset: str | dict, task: str, demos: int, steps: int, out: s
                    save_steps: Sequence[int], episodes: int = 10, split: str = "val",
                    overrides: Sequence[str] | None = None, data_dir: str | Path | None = None,
                    seed: int = 0, batch_size: int = 1, amp: str | None = None, channels_last: bool = False,
-                   eval_workers: int = 1, label: str | None = None, progress: bool = True) -> list[dict]:
+                   augment: bool = True, eval_workers: int = 1, label: str | None = None,
+                   progress: bool = True) -> list[dict]:
     """Train and score one curve (see the module docstring); returns its records, step 0 first.
 
     ``split`` is where the checkpoints are scored: ``val`` (the paper's selection split),
     ``test``, or ``train`` (the demonstrations' own scenes: an overfitting check).
+    ``augment=False`` trains without the SE(2) augmentation (for overfitting checks).
     """
     from cliport import evaluate as ev
     from cliport import train as tr
@@ -71,10 +81,16 @@ def learning_curve(preset: str | dict, task: str, demos: int, steps: int, out: s
     ensure_split(data_dir, task, split, episodes, progress=progress)
 
     saves = sorted({0, *(int(s) for s in save_steps if 0 < int(s) <= steps), int(steps)})
+    sampler = None
+    if not augment:
+        from cliport import data
+
+        goal = cliport_goal_kind(preset, overrides)
+        sampler = data.TrainSampler(task, n_demos=demos, root=data_dir, seed=seed, goal=goal, augment=False)
     t0 = time.perf_counter()
     result = tr.train(preset, task, demos, steps, run, batch_size=batch_size, overrides=overrides, data_dir=data_dir,
                       seed=seed, save_steps=saves, amp=amp, channels_last=channels_last, progress=progress,
-                      log_every=1)
+                      log_every=1, sampler=sampler)
     train_seconds = time.perf_counter() - t0
     timing_path = out / "train_time.json"
     timing = ckpt.read_json(timing_path) if timing_path.is_file() else {}
@@ -101,7 +117,7 @@ def learning_curve(preset: str | dict, task: str, demos: int, steps: int, out: s
             "success_rate": float(rec["success_rate"]), "loss": _loss_near(metrics, step),
             "train_seconds": None if per_step is None else per_step * step,
             "overrides": list(overrides or []), "amp": amp, "channels_last": bool(channels_last),
-            "batch_size": int(batch_size), "seed": int(seed),
+            "batch_size": int(batch_size), "seed": int(seed), "augment": bool(augment),
         })
     records.sort(key=lambda r: r["step"])
     ckpt.atomic_write_bytes(out / "curve.jsonl", "".join(json.dumps(r) + "\n" for r in records).encode())

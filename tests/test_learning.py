@@ -125,3 +125,30 @@ def test_learning_curve_scores_every_checkpoint_and_draws_it(tmp_path):
     again = learning_curve("transporter", BOWL, 2, 2, tmp_path / "curve", save_steps=[1], episodes=1,
                            overrides=TINY_TRANSPORTER, data_dir=root, progress=False)
     assert again == records
+
+
+@pytest.mark.parametrize("seed", [0, 2, 3])
+def test_the_oracle_action_as_a_policy_sees_it_still_solves_block_insertion(seed):
+    """The label a policy learns, converted back the way ``act`` converts its output (pixel
+    centre, the heightmap's z at the pixel, the rotation rounded to one of 36), solves the scene
+    as the oracle's exact pose does. (The place height is then the floor of the L-shaped hole,
+    below the rim the held block meets first.)"""
+    import math
+
+    from cliport import envs, geometry
+
+    env = envs.make(TASK, mode="train")
+    try:
+        obs, _ = env.reset(seed=seed)
+        exact = env.oracle_action()
+        pick_pix = geometry.xyz_to_pix(exact["pick"][:3])
+        place_pix = geometry.xyz_to_pix(exact["place"][:3])
+        step = 2 * math.pi / 36
+        t0 = -float(exact["pick"][3])
+        t1 = round((-float(exact["place"][3]) - t0) / step) * step  # the label's rotation bin
+        action = envs.pixel_action(pick_pix, place_pix, obs["height"], t0, t0 + t1)
+        assert abs(action["place"][2] - exact["place"][2]) > 0.02  # the hole's floor, not the block's height
+        _, reward, *_ = env.step(action)
+    finally:
+        env.close()
+    assert reward == pytest.approx(1.0)

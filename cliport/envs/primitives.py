@@ -54,12 +54,27 @@ class PickPlace:
     retreat_clearance: float = 0.02
     max_steps: int = 6000
 
+    def _held_extent(self, env) -> float:
+        """How far the held object reaches below the tip (0 when nothing is held)."""
+        held = getattr(env.ee, "held", None)
+        if held is None:
+            return 0.0
+        low = env.client.getAABB(held)[0][2]
+        return max(0.0, float(env.robot.tip_pose()[0][2]) - float(low))
+
     def _descend(self, env, start, target) -> MotionResult:
-        """Fast to ``margin`` above ``target``, then slowly down until contact."""
+        """Fast to ``margin`` above ``target``, then slowly down until contact.
+
+        The fast part ends ``margin`` above the target *for the held object's bottom*: a
+        learned policy's place height is the heightmap's at the place pixel, which is the floor
+        of a hole or kit slot (below the rim the held object meets first), so a margin measured
+        from the tip would run the object into the rim at the fast step. The original descends
+        the whole way at its slow step, so only the speed of the approach differs.
+        """
         robot, ee = env.robot, env.ee
         contact = ee.detect_contact
         total = 0
-        near = offset(target, self.margin)
+        near = offset(target, self.margin + self._held_extent(env))
         if start[0][2] - near[0][2] > 1e-4:
             res = robot.move_line(start, near, step_length=self.fast_step, ik_every=2, stop=contact,
                                   step=env.sim_step, max_steps=self.max_steps)
