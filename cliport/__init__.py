@@ -35,6 +35,7 @@ __all__ = [
     "load_spec", "validate", "create_policy", "save", "load", "list_presets", "list_components",
     "apply_overrides", "dump_spec", "SpecError", "Registry", "Child", "DERIVED", "registries",
     "VISION_ENCODERS", "TEXT_ENCODERS", "STREAMS", "FCNS", "FUSIONS", "HEADS", "POLICIES",
+    "save_pretrained", "from_pretrained", "push_to_hub",
 ]
 
 _COMPONENT_MODULES = ("cliport.encoders", "cliport.fusion", "cliport.streams", "cliport.heads", "cliport.policy")
@@ -68,3 +69,24 @@ def list_components() -> dict[str, list[str]]:
     """Registered component names per role."""
     _register_builtins()
     return {role: reg.names() for role, reg in registries().items()}
+
+
+def save_pretrained(policy, directory, **card):
+    """Hugging Face style save with a model card (:func:`cliport.hub.save_pretrained`)."""
+    from cliport.hub import save_pretrained as run
+
+    return run(policy, directory, **card)
+
+
+def from_pretrained(name_or_path, **kwargs):
+    """Load from a folder or a Hub repo id (:func:`cliport.hub.from_pretrained`)."""
+    from cliport.hub import from_pretrained as run
+
+    return run(name_or_path, **kwargs)
+
+
+def push_to_hub(policy, repo_id, **kwargs):
+    """Save with a model card and upload to the Hub (:func:`cliport.hub.push_to_hub`)."""
+    from cliport.hub import push_to_hub as run
+
+    return run(policy, repo_id, **kwargs)
