@@ -276,8 +276,12 @@ def _text_features(model: nn.Module, ids: torch.Tensor) -> tuple[torch.Tensor, t
     computes the sentence (pooling and projection of the model's own config)."""
     tower = getattr(model, "text", None)
     if tower is not None:  # CustomTextCLIP (SigLIP, ...): the tower returns tokens when asked
-        tower.output_tokens = True
-        pooled, tokens = tower(ids)
+        before = getattr(tower, "output_tokens", False)
+        tower.output_tokens = True  # for this call only: encode_text of the shared model stays as it was
+        try:
+            pooled, tokens = tower(ids)
+        finally:
+            tower.output_tokens = before
         return pooled.float(), tokens.float()
     from open_clip.transformer import text_global_pool
 
