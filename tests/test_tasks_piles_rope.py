@@ -206,7 +206,8 @@ def test_packing_boxes_pairs_scene(variant):
         assert np.array_equal(goal.matches, np.eye(len(goal.objs)))
         boxes = [b for b, _ in goal.objs]
         assert len(relevant) == min(2, len(boxes))
-        assert {_color_name(env, b) for b in boxes} == set(relevant)  # every named color is there
+        # boxes only in named colors; as the original, a named color may have none
+        assert {_color_name(env, b) for b in boxes} <= set(relevant)
         distractors = [b for b in env.obj_ids["rigid"] if b not in boxes]
         assert len(distractors) <= 4
         assert all(_color_name(env, b) in _allowed_colors(task_id) and _color_name(env, b) not in relevant
@@ -398,7 +399,9 @@ def _outline_coverage(env, obs, body, rgb):
 
 
 def _plate_top(env) -> float:
-    return max(c[2] + abs(r[2, 2]) * s[2] / 2 for c, r, s in _visual_boxes(env, env.workspace_id))
+    """Height of the table plate's top face as the oracle view measures it."""
+    _, height, mask = env.get_true_image()
+    return float(np.median(height[mask == env.workspace_id]))
 
 
 @pytest.mark.parametrize("task_id", ["separating-piles-seen-colors", "align-rope"])
