@@ -28,6 +28,10 @@ class Camera:
     zrange: tuple[float, float] = (0.01, 10.0)
     noise: bool = False
     shadow: int = 1
+    #: where in its pixel the renderer samples the scene, (x, y) in pixels from the pixel's
+    #: top-left corner: (0.5, 0.5) for EGL; TinyRenderer samples at (0, 1), i.e. the corner of
+    #: the image flipped upside down (see ``for_renderer``)
+    sample_offset: tuple[float, float] = (0.5, 0.5)
     _cache: dict = field(default_factory=dict, compare=False, hash=False, repr=False)
 
     def rotation_matrix(self) -> np.ndarray:
@@ -58,12 +62,13 @@ class Camera:
     def rays(self) -> np.ndarray:
         """[H, W, 3] world-frame vectors r such that the point seen at a pixel with depth d
         (distance along the optical axis) is ``position + d * r``. Pixel (row py, column px) is
-        sampled at its centre (px + 0.5, py + 0.5)."""
+        sampled at (px + ox, py + oy), ``(ox, oy) = sample_offset``."""
         if "rays" not in self._cache:
             h, w = self.image_size
             fx, fy, cx, cy = self.intrinsics
+            ox, oy = self.sample_offset
             px, py = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-            cam = np.stack([(px + 0.5 - cx) / fx, (py + 0.5 - cy) / fy, np.ones_like(px)], axis=-1)
+            cam = np.stack([(px + ox - cx) / fx, (py + oy - cy) / fy, np.ones_like(px)], axis=-1)
             self._cache["rays"] = cam @ self.rotation_matrix().T
         return self._cache["rays"]
 
@@ -126,24 +131,45 @@ REALSENSE_D415 = (
 )
 
 
-def _oracle_camera() -> Camera:
+def _oracle_camera(sample_offset=(0.5, 0.5)) -> Camera:
     # A near-orthographic camera 1000 m above the workspace centre whose pixels are exactly the
     # heightmap cells: image rows run along world +y, columns along world -x, one pixel per
-    # 3.125 mm cell, so every pixel centre projects onto one cell centre.
+    # 3.125 mm cell, so every pixel's sample projects onto one cell centre. A renderer that
+    # samples elsewhere in the pixel than its centre gets the camera moved by the difference, so
+    # its samples still fall on cell centres (on cell borders they would be binned at random).
     rows, cols = IMAGE_SHAPE
     dist = 1000.0
     f = dist / PIXEL_SIZE
+    ox, oy = sample_offset
     centre = ((TASK_BOUNDS[0, 0] + TASK_BOUNDS[0, 1]) / 2, (TASK_BOUNDS[1, 0] + TASK_BOUNDS[1, 1]) / 2)
     # camera axes in the world: x_cam = -x, y_cam = +y, z_cam = -z (rotation of pi about y)
     rotation = (0.0, 1.0, 0.0, 0.0)
+    position = (centre[0] + (ox - 0.5) * PIXEL_SIZE, centre[1] - (oy - 0.5) * PIXEL_SIZE, dist)
     return Camera(
-        "oracle", (rows, cols), (f, f, cols / 2.0, rows / 2.0), (centre[0], centre[1], dist), rotation,
-        zrange=(dist - 0.3, dist + 1.0), shadow=0,
+        "oracle", (rows, cols), (f, f, cols / 2.0, rows / 2.0), position, rotation,
+        zrange=(dist - 0.3, dist + 1.0), shadow=0, sample_offset=tuple(sample_offset),
     )
 
 
 #: The privileged top-down camera (see ``_oracle_camera``).
 ORACLE = _oracle_camera()
+
+
+#: pixel sample positions of the two renderers (measured: footprints computed from geometry
+#: match the rendered segmentation to within 3 of 10,600 cells only with these)
+SAMPLE_OFFSETS = {"egl": (0.5, 0.5), "tiny": (0.0, 1.0)}
+
+
+def for_renderer(camera: Camera, renderer: str) -> Camera:
+    """``camera`` with the pixel sample positions of ``renderer`` ('egl' or 'tiny'), so that
+    back-projected pixels land where that renderer looked."""
+    from dataclasses import replace
+
+    if renderer not in SAMPLE_OFFSETS:
+        raise ValueError(f"renderer must be one of {sorted(SAMPLE_OFFSETS)}, got {renderer!r}")
+    if camera.name == ORACLE.name:
+        return _oracle_camera(SAMPLE_OFFSETS[renderer])
+    return replace(camera, sample_offset=SAMPLE_OFFSETS[renderer], _cache={})
 
 
 def render(client, camera: Camera, renderer: int, *, segmentation: bool = True, rng: np.random.Generator | None = None):

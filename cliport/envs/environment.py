@@ -112,7 +112,6 @@ class CliportEnv(gym.Env):
         self.hz = int(hz or self.task.hz)
         self.settle_steps = int(settle_steps)
         self.max_reset_attempts = int(max_reset_attempts)
-        self.cameras = cameras.REALSENSE_D415
         rows, cols = IMAGE_SHAPE
         self.observation_space = spaces.Dict(
             {
@@ -129,6 +128,9 @@ class CliportEnv(gym.Env):
         with _quiet_stdout():  # "argv[0]="
             self.client = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
         self.renderer, self._render_flag = self._load_renderer(renderer)
+        # back-projection follows where this renderer samples its pixels
+        self.cameras = tuple(cameras.for_renderer(cam, self.renderer) for cam in cameras.REALSENSE_D415)
+        self.oracle_camera = cameras.for_renderer(cameras.ORACLE, self.renderer)
         self.robot: UR5 | None = None
         self.ee = None
         self.obj_ids: dict[str, list[int]] = {"fixed": [], "rigid": [], "deformable": []}
@@ -258,8 +260,8 @@ class CliportEnv(gym.Env):
         the task bounds, from the oracle camera; ``mask`` holds body ids (cells no point
         reaches hold 0)."""
         if self._true_image is None:
-            color, depth, seg = cameras.render(self.client, cameras.ORACLE, self._render_flag)
-            points = heightmap.world_points(depth, cameras.ORACLE)
+            color, depth, seg = cameras.render(self.client, self.oracle_camera, self._render_flag)
+            points = heightmap.world_points(depth, self.oracle_camera)
             channels = np.concatenate([color.astype(np.int32), seg[..., None]], axis=-1)
             height, values, _ = heightmap.reconstruct(points, channels, TASK_BOUNDS)
             self._true_image = (values[..., :3].astype(np.uint8), height, values[..., 3].astype(np.int32))

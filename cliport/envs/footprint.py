@@ -210,13 +210,23 @@ def body_triangles(client, body: int, urdf: str | None = None, scale: float = 1.
     return np.concatenate(out) if out else np.zeros((0, 3, 3))
 
 
-def rasterize(triangles: np.ndarray, bounds=TASK_BOUNDS, pixel_size: float = PIXEL_SIZE) -> np.ndarray:
-    """bool [rows, cols]: cells whose centre lies inside the xy projection of a triangle."""
+def rasterize(triangles: np.ndarray, bounds=TASK_BOUNDS, pixel_size: float = PIXEL_SIZE, heights: bool = False):
+    """bool [rows, cols]: cells whose centre lies inside the xy projection of a triangle.
+    With ``heights``, also float [rows, cols]: the highest world z of the triangles over each
+    cell centre (NaN where there is none)."""
     rows = int(round((bounds[1, 1] - bounds[1, 0]) / pixel_size))
     cols = int(round((bounds[0, 1] - bounds[0, 0]) / pixel_size))
     mask = np.zeros((rows, cols), dtype=bool)
+    top = np.full(rows * cols, -np.inf) if heights else None
+
+    def result():
+        if not heights:
+            return mask
+        t = top.reshape(rows, cols)
+        return mask, np.where(np.isfinite(t), t, np.nan)
+
     if len(triangles) == 0:
-        return mask
+        return result()
     # triangle vertices in cell units: u along columns (x), v along rows (y); centres at k + 0.5
     u = (triangles[..., 0] - bounds[0, 0]) / pixel_size - 0.5
     v = (triangles[..., 1] - bounds[1, 0]) / pixel_size - 0.5
@@ -229,7 +239,7 @@ def rasterize(triangles: np.ndarray, bounds=TASK_BOUNDS, pixel_size: float = PIX
     keep = (w > 0) & (h > 0) & (np.abs(area) > 1e-12)
     idx = np.flatnonzero(keep)
     if idx.size == 0:
-        return mask
+        return result()
     # process triangles in groups of similar window size so the padded windows stay small
     order = idx[np.argsort((w[idx] * h[idx]), kind="stable")]
     start = 0
@@ -257,7 +267,19 @@ def rasterize(triangles: np.ndarray, bounds=TASK_BOUNDS, pixel_size: float = PIX
             edge = (ub - ua) * (py - va) - (vb - va) * (px - ua)
             inside = inside & (s * edge >= -1e-9)
         mask[rr[inside], cc[inside]] = True
-    return mask
+        if heights:
+            # barycentric z at the cell centres inside each triangle
+            g = np.broadcast_to(np.arange(len(group))[:, None, None], inside.shape)[inside]
+            ti = group[g]
+            x, y = px[inside], py[inside]
+            du1, dv1 = u[ti, 1] - u[ti, 0], v[ti, 1] - v[ti, 0]
+            du2, dv2 = u[ti, 2] - u[ti, 0], v[ti, 2] - v[ti, 0]
+            det = du1 * dv2 - du2 * dv1
+            b1 = ((x - u[ti, 0]) * dv2 - (y - v[ti, 0]) * du2) / det
+            b2 = ((y - v[ti, 0]) * du1 - (x - u[ti, 0]) * dv1) / det
+            z = triangles[ti, 0, 2] + b1 * (triangles[ti, 1, 2] - triangles[ti, 0, 2]) + b2 * (triangles[ti, 2, 2] - triangles[ti, 0, 2])
+            np.maximum.at(top, rr[inside] * cols + cc[inside], z)
+    return result()
 
 
 def body_footprint(client, body: int, bounds=TASK_BOUNDS, pixel_size: float = PIXEL_SIZE, urdf: str | None = None,

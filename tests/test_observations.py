@@ -1,0 +1,246 @@
+"""Checks that look at the images: what a policy sees in the first observation of every task
+family, under every renderer that loads here.
+
+* every goal-relevant thing (the task's fixed bodies: zones, squares, bowls, kits and their
+  holes, containers, stands with rods, pallets, corners, fixtures) covers at least a stated
+  share of its expected footprint, in each camera (segmentation) and in the fused colour
+  heightmap (colour differs from the table's); the footprint comes from the body's pose and
+  visual geometry (``cliport.envs.footprint``), not from hand-picked pixels;
+* empty heightmap cells in the workspace <= 1 %, and the table region is uniform;
+* the same seed builds the same scene under EGL and TinyRenderer.
+
+A new task family joins with one entry in ``FAMILIES``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet")
+
+from cliport import geometry  # noqa: E402
+from cliport.envs import assets, footprint, make  # noqa: E402
+
+
+@dataclass(frozen=True)
+class Family:
+    """``task``: a task id of the family; ``camera``: the least share of a goal-relevant
+    body's footprint that each camera must show as that body; ``fused``: the least share of its
+    footprint cells whose fused colour differs from the table's; ``slow``: only in the full run."""
+
+    task: str
+    camera: float
+    fused: float
+    slow: bool = True
+
+
+#: One entry per task family. The shares are below what every renderer shows today (the
+#: measured minimum over bodies, cameras and renderers is in the comment) and well above what
+#: a hidden or dotted outline gives (0 with TinyRenderer, under 0.3 with EGL before the fix).
+FAMILIES = {
+    "separating-piles": Family("separating-piles-seen-colors", 0.6, 0.6, slow=False),
+    "align-rope": Family("align-rope", 0.6, 0.6, slow=False),
+    "put-block-in-bowl": Family("put-block-in-bowl-seen-colors", 0.6, 0.6),
+    "assembling-kits-seq": Family("assembling-kits-seq-seen-colors", 0.5, 0.5),
+    "packing-boxes-pairs": Family("packing-boxes-pairs-seen-colors", 0.5, 0.5),
+    "packing-shapes": Family("packing-shapes", 0.5, 0.5),
+    "packing-builtin-objects": Family("packing-seen-builtin-objects-seq", 0.5, 0.5),
+    "stack-block-pyramid-seq": Family("stack-block-pyramid-seq-seen-colors", 0.5, 0.5),
+    "towers-of-hanoi-seq": Family("towers-of-hanoi-seq-seen-colors", 0.5, 0.5),
+}
+
+#: the original's first observations (TinyRenderer) have about 0.2 % empty cells
+MAX_EMPTY = 0.01
+#: a cell "shows" a body in the fused colour map when its colour is this close (RGB distance)
+#: to a camera pixel that sees the body at that cell
+COLOR_DISTANCE = 40.0
+
+
+def renderers() -> list[str]:
+    from cliport.envs.environment import CliportEnv
+
+    found = ["tiny"]
+    try:
+        env = CliportEnv("put-block-in-bowl-seen-colors", renderer="egl")
+    except RuntimeError:
+        return found
+    env.close()
+    return ["egl"] + found
+
+
+RENDERERS = renderers()
+
+
+@pytest.fixture(autouse=True)
+def _asset_cache(tmp_path_factory):
+    assets.set_cache_dir(tmp_path_factory.getbasetemp() / "assets")
+    yield
+    assets.set_cache_dir(None)
+
+
+def _params():
+    out = []
+    for name, fam in FAMILIES.items():
+        for r in RENDERERS:
+            marks = [pytest.mark.slow] if fam.slow else []
+            out.append(pytest.param(fam, r, id=f"{name}-{r}", marks=marks))
+    return out
+
+
+# -- measurements -----------------------------------------------------------------------------
+
+
+def expected_cells(env, body):
+    """(footprint mask [320, 160], top z [320, 160]) of ``body`` from its pose and geometry."""
+    urdf, scale = env._sources.get(body, (None, 1.0))
+    tris = footprint.body_triangles(env.client, body, urdf, scale)
+    return footprint.rasterize(tris, geometry.BOUNDS, geometry.PIXEL_SIZE, heights=True)
+
+
+def cell_points(mask, top) -> np.ndarray:
+    """[N, 3] world points at the centres of the cells of ``mask``, at the body's top z."""
+    rows, cols = np.nonzero(mask)
+    x = geometry.BOUNDS[0, 0] + (cols + 0.5) * geometry.PIXEL_SIZE
+    y = geometry.BOUNDS[1, 0] + (rows + 0.5) * geometry.PIXEL_SIZE
+    return np.stack([x, y, np.maximum(top[rows, cols], 0.0)], axis=1)
+
+
+def project(camera, points, renderer: str):
+    """(row, col) int arrays of the pixels that see ``points`` and a bool 'inside the image',
+    with the renderer's pixel sample positions (``camera.sample_offset``)."""
+    rot = camera.rotation_matrix()
+    cam = (points - np.asarray(camera.position)) @ rot
+    fx, fy, cx, cy = camera.intrinsics
+    qx = fx * cam[:, 0] / cam[:, 2] + cx
+    qy = fy * cam[:, 1] / cam[:, 2] + cy
+    ox, oy = camera.sample_offset
+    col, row = np.floor(qx + 0.5 - ox).astype(np.int64), np.floor(qy + 0.5 - oy).astype(np.int64)
+    h, w = camera.image_size
+    inside = (cam[:, 2] > 0) & (row >= 0) & (row < h) & (col >= 0) & (col < w)
+    return row, col, inside
+
+
+def coverage(env, obs, images, renderer: str) -> dict[int, dict[str, float]]:
+    """Per fixed body: the share of its footprint each camera shows as that body, and the share
+    of its footprint cells whose fused colour is the colour some camera sees the body with at
+    that cell."""
+    out = {}
+    for body in env.obj_ids["fixed"]:
+        mask, top = expected_cells(env, body)
+        if mask.sum() == 0:
+            continue
+        pts = cell_points(mask, top)
+        fused = obs["color"][mask].astype(np.float64)
+        shown = np.zeros(len(pts), dtype=bool)  # the fused cell has the colour a camera sees the body with
+        shares = {}
+        for cam, im in zip(env.cameras, images):
+            row, col, inside = project(cam, pts, renderer)
+            assert inside.mean() > 0.5, f"body {body} is mostly outside camera {cam.name}"
+            row, col = np.clip(row, 0, cam.image_size[0] - 1), np.clip(col, 0, cam.image_size[1] - 1)
+            seen = inside & (im["segmentation"][row, col] == body)
+            shares[cam.name] = float(seen[inside].mean())
+            near = np.linalg.norm(fused - im["color"][row, col].astype(np.float64), axis=1) < COLOR_DISTANCE
+            shown |= seen & near
+        shares["fused"] = float(shown.mean())
+        out[body] = shares
+    return out
+
+
+# -- tests ------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("family,renderer", _params())
+def test_goal_things_are_visible_in_every_camera_and_the_fused_map(family, renderer):
+    env = make(family.task, mode="val", renderer=renderer)
+    try:
+        obs, info = env.reset(seed=1)
+        assert info["renderer"] == renderer
+        assert env.obj_ids["fixed"], f"{family.task}: no fixed (goal-relevant) body to check"
+        cov = coverage(env, obs, env.render_cameras(), renderer)
+        assert cov, f"{family.task}: no fixed body has a footprint inside the workspace"
+        for body, shares in cov.items():
+            for where, share in shares.items():
+                need = family.fused if where == "fused" else family.camera
+                assert share >= need, (
+                    f"{family.task} ({renderer}): body {body} covers {share:.2f} of its footprint in {where}, "
+                    f"expected at least {need}; all: {shares}")
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("renderer", RENDERERS)
+def test_no_empty_cells_and_a_uniform_table(renderer):
+    env = make("put-block-in-bowl-seen-colors", mode="val", renderer=renderer)
+    try:
+        for seed in (1, 3):
+            obs, _ = env.reset(seed=seed)
+            empty = float((obs["height"] == 0).mean())
+            assert empty <= MAX_EMPTY, f"{renderer}: {100 * empty:.2f} % of heightmap cells are empty"
+            _, _, mask = env.get_true_image()
+            assert (mask == env.workspace_id).mean() > 0.5, f"{renderer}: the oracle view lost the plate"
+            from scipy import ndimage
+
+            free = ~ndimage.binary_dilation(env.occupied_cells(), iterations=3)
+            gray = obs["color"][free].astype(np.float64).mean(axis=1)
+            median = float(np.median(gray))
+            # the original's table is gray 47 (TinyRenderer); EGL lights it at about 51
+            assert 40 <= median <= 58, f"{renderer}: table gray {median}"
+            # shadows darken a few percent of the table by up to ~8 gray levels; stripes or
+            # z-fighting spread it far more
+            off = float((np.abs(gray - median) > 10).mean())
+            assert off < 0.02, f"{renderer}: {100 * off:.1f} % of table cells are more than 10 gray levels off"
+            assert float(np.std(gray)) < 3.0, f"{renderer}: table gray spread {np.std(gray):.2f}"
+    finally:
+        env.close()
+
+
+SAME_SCENE_TASKS = ["put-block-in-bowl-seen-colors", "assembling-kits-seq-seen-colors", "separating-piles-seen-colors",
+                    "packing-shapes"]
+
+
+@pytest.mark.skipif("egl" not in RENDERERS, reason="the EGL renderer plugin does not load here")
+@pytest.mark.parametrize("task", SAME_SCENE_TASKS)
+def test_same_seed_same_scene_under_both_renderers(task):
+    poses = {}
+    for r in ("egl", "tiny"):
+        env = make(task, mode="val", renderer=r)
+        try:
+            _, info = env.reset(seed=1)
+            poses[r] = {b: (np.asarray(p), np.asarray(q)) for b, (p, q, _) in info["objects"].items()}
+            poses[r + "-goal"] = info["lang_goal"]
+        finally:
+            env.close()
+    assert poses["egl-goal"] == poses["tiny-goal"]
+    assert poses["egl"].keys() == poses["tiny"].keys()
+    for b in poses["egl"]:
+        (p0, q0), (p1, q1) = poses["egl"][b], poses["tiny"][b]
+        assert np.allclose(p0, p1, atol=1e-9) and np.allclose(q0, q1, atol=1e-9), (task, b, p0, p1)
+
+
+def _manifest(root, task, split, renderer):
+    import json
+
+    from cliport.data.demos import DATASET_FORMAT, DATASET_VERSION, dataset_dir
+
+    folder = dataset_dir(root, task, split)
+    folder.mkdir(parents=True, exist_ok=True)
+    m = {"format": DATASET_FORMAT, "version": DATASET_VERSION, "task": task, "split": split, "episodes": [],
+         "seeds": [], "renderer": renderer}
+    (folder / "manifest.json").write_text(json.dumps(m))
+
+
+def test_evaluation_uses_the_datasets_renderer_and_refuses_mixed_ones(tmp_path):
+    from cliport import evaluate
+
+    task = "align-rope"
+    _manifest(tmp_path, task, "train", "tiny")
+    _manifest(tmp_path, task, "val", "tiny")
+    assert evaluate.dataset_renderer(tmp_path, task, "val") == "tiny"
+    _manifest(tmp_path, task, "test", "egl")
+    with pytest.raises(ValueError, match="different renderers"):
+        evaluate.dataset_renderer(tmp_path, task, "test")
+    _manifest(tmp_path, "other", "val", None)
+    with pytest.warns(UserWarning, match="record no renderer"):
+        assert evaluate.dataset_renderer(tmp_path, "other", "val") == "auto"
