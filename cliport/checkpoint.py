@@ -258,7 +258,7 @@ def save_checkpoint(run_dir: str | os.PathLike, step: int, policy, optimizer: to
     if keep_optimizer not in ("last", "all"):
         raise ValueError(f"keep_optimizer: expected 'last' or 'all', got {keep_optimizer!r}")
     import cliport  # the policy library: cliport.save(policy, folder)
-    from safetensors.torch import save_file
+    from cliport.io import atomic_save_tensors
 
     ckdir = Path(run_dir) / kind
     ckdir.mkdir(parents=True, exist_ok=True)
@@ -269,7 +269,7 @@ def save_checkpoint(run_dir: str | os.PathLike, step: int, policy, optimizer: to
     tmp.mkdir()
     cliport.save(policy, tmp)
     tensors, meta = optimizer_to_files(optimizer)
-    save_file(tensors, str(tmp / "optimizer.safetensors"))
+    atomic_save_tensors(tmp / "optimizer.safetensors", tensors)  # streamed, with open()'s file mode
     (tmp / "optimizer.json").write_text(json.dumps(meta, indent=1))
     (tmp / "state.json").write_text(json.dumps({"step": int(step), **state}))
     files = {}

@@ -94,9 +94,9 @@ def atomic_save_tensors(path: str | os.PathLike, tensors: "dict[str, torch.Tenso
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
-        if hasattr(os, "chmod"):  # mkstemp makes the file 0600; give it the mode open() would
-            os.chmod(tmp, 0o666 & ~_UMASK)
         save_file(tensors, tmp, metadata=metadata)
+        # mkstemp, and safetensors itself, make the file 0600; give it the mode open() would
+        os.chmod(tmp, 0o666 & ~_UMASK)
         with open(tmp, "rb") as handle:
             os.fsync(handle.fileno())
         record = {"size": os.path.getsize(tmp), "sha256": file_sha256(tmp)}

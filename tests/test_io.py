@@ -84,3 +84,17 @@ def test_quiet_native_output_silences_c_level_writes_and_restores_them(capfd):
     out, err = capfd.readouterr()
     assert "from C" not in out + err
     assert "visible again" in out
+
+
+def test_saved_tensors_get_the_mode_of_a_plain_write(tmp_path):
+    import torch
+    from safetensors.torch import load_file
+
+    plain = tmp_path / "plain.txt"
+    plain.write_text("x")
+    target = tmp_path / "t.safetensors"
+    record = io.atomic_save_tensors(target, {"a": torch.arange(6.0)}, {"format": "test"})
+    assert stat.S_IMODE(target.stat().st_mode) == stat.S_IMODE(plain.stat().st_mode)
+    assert record == {"size": target.stat().st_size, "sha256": io.file_sha256(target)}
+    assert torch.equal(load_file(str(target))["a"], torch.arange(6.0))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["plain.txt", "t.safetensors"]
