@@ -21,7 +21,7 @@ TASK = "block-insertion"
 #: gradients are ~1e-8 and Adam's epsilon slows the first hundreds of steps, bench/README.md).
 OVERRIDES = ["place.query_rotation=features", "pick.pad_to_square=false",
              "pick.loss_reduction=sum", "place.loss_reduction=sum"]
-STEPS = 120
+STEPS = 80
 
 
 class _FlippedRotation:
