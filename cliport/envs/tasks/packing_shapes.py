@@ -41,9 +41,11 @@ class PackingShapes(Task):
     box)."""
 
     max_steps = 1
-    #: lift, carry and retreat at 0.004 (the core default 0.01 retreats 9 mm per step right after the
-    #: release, and the tip, still touching the object, drags it by 1-4 cm)
-    primitive_options = {"speed": 0.004}
+    #: the original's pick-and-place speed: with the 0/1 score a released shape dragged by 1-4 cm
+    #: by the retreating tip stays in the box (oracle 3/3 at the original's 0.01 and 3/3 at 0.004,
+    #: test seeds 0-2), so the kitting tasks' slower carry is not needed here;
+    #: ``primitive_options={"speed": 0.004}`` restores it
+    primitive_options: dict = {}
     completion = "done packing shapes."
     n_objects: int = 5
     container_xy: tuple = (0.10, 0.15)
