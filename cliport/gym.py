@@ -14,7 +14,9 @@ The observation is the simulator's ``{"color", "height"}`` heightmap pair plus `
 changes during an episode for the ``-seq`` tasks. Keyword arguments of ``gymnasium.make`` go to
 :class:`cliport.envs.CliportEnv` (``mode``, ``renderer``, ``task_options``, ...). Episodes end
 (``truncated``) at the task's own step limit; ``max_episode_steps`` adds gymnasium's
-``TimeLimit``. ``render()`` returns the front camera's RGB frame, so ``RecordVideo`` works.
+``TimeLimit``. Actions are ``{"pick", "place"}``, each ``[x, y, z, yaw]`` scaled to ``[-1, 1]``
+over the workspace and yaw range (gymnasium's convention; :meth:`CliportGymEnv.to_world` and
+:meth:`CliportGymEnv.from_world` convert, and ``oracle_action()`` answers in the scaled form). ``render()`` returns the front camera's RGB frame, so ``RecordVideo`` works.
 :class:`InstructionObservation` adds the same key to an environment built with
 :func:`cliport.envs.make`.
 """
@@ -23,9 +25,11 @@ from __future__ import annotations
 import string
 
 import gymnasium
+import numpy as np
 from gymnasium import spaces
 
 from cliport.envs import CliportEnv, list_tasks
+from cliport.envs.environment import ACTION_HIGH, ACTION_LOW
 
 __all__ = ["NAMESPACE", "VERSION", "env_id", "register_all", "CliportGymEnv", "InstructionObservation",
            "INSTRUCTION_CHARSET", "INSTRUCTION_MAX_LENGTH"]
@@ -51,13 +55,34 @@ class CliportGymEnv(CliportEnv):
     def __init__(self, task: str, mode: str = "train", **options):
         super().__init__(task, mode, **options)
         self.observation_space = spaces.Dict({**self.observation_space.spaces, "instruction": instruction_space()})
+        unit = spaces.Box(-1.0, 1.0, ACTION_LOW.shape, dtype=np.float32)
+        self.action_space = spaces.Dict({"pick": unit, "place": spaces.Box(-1.0, 1.0, ACTION_LOW.shape, dtype=np.float32)})
+
+    @staticmethod
+    def to_world(action: dict) -> dict:
+        """Scaled ``[-1, 1]`` action -> the simulator's world poses ``[x, y, z, yaw]``."""
+        half = (ACTION_HIGH.astype(np.float64) - ACTION_LOW) / 2
+        return {k: (ACTION_LOW + (np.asarray(action[k], np.float64) + 1.0) * half).astype(np.float32)
+                for k in ("pick", "place")}
+
+    @staticmethod
+    def from_world(action: dict) -> dict:
+        """World poses -> the scaled action (inverse of :meth:`to_world`)."""
+        half = (ACTION_HIGH.astype(np.float64) - ACTION_LOW) / 2
+        return {k: ((np.asarray(action[k], np.float64) - ACTION_LOW) / half - 1.0).astype(np.float32)
+                for k in ("pick", "place")}
+
+    def oracle_action(self):
+        act = super().oracle_action()
+        return None if act is None else self.from_world(act)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         obs, info = super().reset(seed=seed, options=options)
         return _with_instruction(obs, self.task.lang_goal), info
 
     def step(self, action):
-        obs, reward, terminated, truncated, info = super().step(action)
+        self._parse_action(action)  # the same clear errors for a malformed action
+        obs, reward, terminated, truncated, info = super().step(self.to_world(action))
         return _with_instruction(obs, self.task.lang_goal), reward, terminated, truncated, info
 
 

@@ -84,3 +84,15 @@ def test_instruction_wrapper_on_a_plain_env():
         env.close()
     with pytest.raises(TypeError, match="CliportEnv"):
         cgym.InstructionObservation(gymnasium.make("CartPole-v1"))
+
+
+def test_scaled_actions_round_trip():
+    from cliport.envs.environment import ACTION_HIGH, ACTION_LOW
+
+    world = {"pick": ACTION_LOW.copy(), "place": ((ACTION_LOW + ACTION_HIGH) / 2).astype(np.float32)}
+    scaled = cgym.CliportGymEnv.from_world(world)
+    np.testing.assert_allclose(scaled["pick"], -1.0, atol=1e-6)
+    np.testing.assert_allclose(scaled["place"], 0.0, atol=1e-6)
+    back = cgym.CliportGymEnv.to_world(scaled)
+    for k in world:
+        np.testing.assert_allclose(back[k], world[k], atol=1e-6)
