@@ -5,6 +5,10 @@
   paper's figures.
 * Rollout (``--video FILE.mp4|.gif``): one episode played by the policy, every frame with the
   instruction, the step and the running score drawn in.
+* Gallery (``cliport show gallery --out FILE.png``): one contact sheet with the first colour
+  and height observation of every task variant, and the original environment's observations
+  beside them where a ``--reference DIR`` holds them (``DIR/<task>/seed<N>_obs0.npz`` with
+  ``cmap`` and ``hmap``).
 """
 from __future__ import annotations
 
@@ -17,7 +21,8 @@ import numpy as np
 
 from cliport import checkpoint as ckpt
 
-__all__ = ["affordance_figure", "save_affordances", "rollout_frames", "save_video", "show", "main"]
+__all__ = ["affordance_figure", "save_affordances", "rollout_frames", "save_video", "show", "main",
+           "gallery_sheet", "save_gallery", "gallery_main", "top_view"]
 
 
 def _plt():
@@ -196,8 +201,173 @@ def show(run: str | Path, task: str, seed: int, out: str | Path | None = None, v
     return result
 
 
+# ----------------------------------------------------------------------------- gallery
+
+#: heights above this are drawn white in the gallery's height tiles
+GALLERY_MAX_HEIGHT = 0.1
+_LABEL = 14  # pixels of caption above each tile
+
+
+def top_view(image: np.ndarray) -> np.ndarray:
+    """A [320, 160(, C)] heightmap-shaped array as seen from the far side of the table
+    (the reference images' view): [160, 320(, C)], far x at the top."""
+    a = np.asarray(image)
+    return np.swapaxes(a, 0, 1)[::-1, ::-1]
+
+
+def _height_rgb(height: np.ndarray) -> np.ndarray:
+    h = np.clip(np.asarray(height, dtype=np.float64) / GALLERY_MAX_HEIGHT, 0.0, 1.0)
+    g = np.round(255 * np.sqrt(h)).astype(np.uint8)  # square root: low objects stay visible
+    out = np.repeat(g[..., None], 3, axis=-1)
+    out[np.asarray(height) == 0] = (160, 0, 160)  # empty cells (no point reached them) in magenta
+    return out
+
+
+def _tile(title: str, color=None, height=None, message: str | None = None) -> np.ndarray:
+    from PIL import Image, ImageDraw
+
+    w, h = 2 * 320 + 4, 160 + _LABEL
+    tile = np.full((h, w, 3), 255, dtype=np.uint8)
+    if color is not None:
+        tile[_LABEL:, :320] = top_view(color)
+        tile[_LABEL:, 324:] = top_view(_height_rgb(height))
+    img = Image.fromarray(tile)
+    draw = ImageDraw.Draw(img)
+    draw.text((2, 1), title[:100], fill=(0, 0, 0))
+    if message:
+        y = _LABEL + 20
+        for line in _wrap(message, 100)[:8]:
+            draw.text((8, y), line, fill=(150, 0, 0))
+            y += 14
+    return np.asarray(img)
+
+
+def _wrap(text: str, width: int) -> list[str]:
+    words, lines, line = text.split(), [], ""
+    for word in words:
+        if line and len(line) + 1 + len(word) > width:
+            lines.append(line)
+            line = word
+        else:
+            line = f"{line} {word}".strip()
+    return lines + ([line] if line else [])
+
+
+def _reference_tiles(reference: Path, task: str, seed: int) -> list[np.ndarray]:
+    folder = reference / task
+    files = sorted(folder.glob("seed*_obs0.npz")) if folder.is_dir() else []
+    if not files:
+        return []
+    preferred = folder / f"seed{seed}_obs0.npz"
+    path = preferred if preferred.is_file() else files[0]
+    with np.load(path, allow_pickle=False) as d:
+        try:
+            cmap, hmap = np.asarray(d["cmap"], dtype=np.uint8), np.asarray(d["hmap"], dtype=np.float32)
+        except KeyError as e:
+            raise ValueError(f"{path}: missing array {e} (expected 'cmap' and 'hmap')") from None
+    if cmap.shape != (320, 160, 3) or hmap.shape != (320, 160):
+        raise ValueError(f"{path}: cmap {cmap.shape} / hmap {hmap.shape}, expected (320, 160, 3) / (320, 160)")
+    empty = 100.0 * float((hmap == 0).mean())
+    return [_tile(f"ORIGINAL {task} {path.stem.split('_')[0]}  (empty {empty:.2f} %)", cmap, hmap)]
+
+
+def gallery_sheet(tasks: list[str] | None = None, seed: int = 1, mode: str = "val", renderer: str = "auto",
+                  reference: str | Path | None = None, columns: int = 3, progress=None) -> tuple[np.ndarray, list[dict]]:
+    """The contact sheet (uint8 [H, W, 3]) and one record per task: the first colour and height
+    observation of scene ``seed`` of every task (all registered ids by default), each followed
+    by the original's observation from ``reference`` where it has one."""
+    from cliport import envs
+
+    tasks = list(tasks) if tasks else envs.list_tasks()
+    ref = Path(reference) if reference is not None else None
+    if ref is not None and not ref.is_dir():
+        raise FileNotFoundError(f"{ref}: no reference folder here")
+    tiles, records = [], []
+    for task in tasks:
+        rec = {"task": task}
+        try:
+            env = envs.make(task, mode=mode, renderer=renderer)
+        except KeyError as e:
+            raise ValueError(str(e)) from None
+        try:
+            obs, info = env.reset(seed=int(seed))
+        except Exception as e:  # a task that cannot be built here (e.g. missing object meshes)
+            rec["error"] = f"{type(e).__name__}: {e}"
+            tiles.append(_tile(f"{task}  seed {seed}", message=rec["error"]))
+        else:
+            empty = 100.0 * float((obs["height"] == 0).mean())
+            rec.update(renderer=info["renderer"], empty_percent=empty, instruction=info["lang_goal"])
+            tiles.append(_tile(f"{task}  seed {seed}  {info['renderer']}  (empty {empty:.2f} %)", obs["color"], obs["height"]))
+        finally:
+            env.close()
+        if ref is not None:
+            refs = _reference_tiles(ref, task, seed)
+            rec["reference"] = bool(refs)
+            tiles.extend(refs)
+        records.append(rec)
+        if progress is not None:
+            progress(rec)
+    th, tw = tiles[0].shape[:2]
+    gap = 6
+    rows = (len(tiles) + columns - 1) // columns
+    header = 22
+    sheet = np.full((header + rows * (th + gap), columns * (tw + gap), 3), 255, dtype=np.uint8)
+    for i, tile in enumerate(tiles):
+        r, c = divmod(i, columns)
+        y, x = header + r * (th + gap), c * (tw + gap)
+        sheet[y:y + th, x:x + tw] = tile
+    from PIL import Image, ImageDraw
+
+    img = Image.fromarray(sheet)
+    ImageDraw.Draw(img).text(
+        (4, 4), f"first observation, {mode} seed {seed}: colour | height (0 to {GALLERY_MAX_HEIGHT} m, square-root "
+                "scale; empty cells magenta); far side of the table at the top", fill=(0, 0, 0))
+    return np.asarray(img), records
+
+
+def save_gallery(out: str | Path, **kwargs) -> list[dict]:
+    """Write ``gallery_sheet(**kwargs)`` to ``out`` (PNG, atomically); returns the records."""
+    from PIL import Image
+
+    out = Path(out)
+    if out.suffix.lower() != ".png":
+        raise ValueError(f"{out}: the gallery must end in .png")
+    sheet, records = gallery_sheet(**kwargs)
+    buf = io.BytesIO()
+    Image.fromarray(sheet).save(buf, format="PNG", optimize=True)
+    ckpt.atomic_write_bytes(out, buf.getvalue())
+    return records
+
+
+def gallery_main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="cliport show gallery",
+                                description="One contact sheet with the first observation of every task variant.")
+    p.add_argument("--out", required=True, help="PNG file")
+    p.add_argument("--tasks", nargs="*", default=None, help="task ids (default: every registered task)")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--split", choices=["train", "val", "test"], default="val", help="env mode of the scenes")
+    p.add_argument("--renderer", choices=["auto", "egl", "tiny"], default="auto")
+    p.add_argument("--reference", default=None, help="folder of the original's observations, DIR/<task>/seed<N>_obs0.npz")
+    p.add_argument("--columns", type=int, default=3)
+    args = p.parse_args(argv)
+    try:
+        records = save_gallery(args.out, tasks=args.tasks, seed=args.seed, mode=args.split, renderer=args.renderer,
+                               reference=args.reference, columns=max(1, args.columns),
+                               progress=lambda r: print(r, file=sys.stderr, flush=True))
+    except (FileNotFoundError, ValueError) as e:
+        print(f"cliport show gallery: {e}", file=sys.stderr)
+        return 1
+    print({"gallery": str(args.out), "tasks": len(records), "errors": sum("error" in r for r in records)})
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="cliport show", description="Draw affordance heatmaps or an episode video.")
+    if argv is None:
+        argv = sys.argv[1:]
+    if argv and argv[0] == "gallery":
+        return gallery_main(argv[1:])
+    p = argparse.ArgumentParser(prog="cliport show", description="Draw affordance heatmaps or an episode video "
+                                "(`cliport show gallery --help`: the first observation of every task).")
     p.add_argument("--run", required=True)
     p.add_argument("--checkpoint", default="last", help="last | best | STEP")
     p.add_argument("--task", required=True)

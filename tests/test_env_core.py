@@ -104,16 +104,21 @@ def test_pix_xyz_round_trip():
         assert xyz[2] == pytest.approx(float(height[pix]))
 
 
-def test_oracle_camera_pixels_are_heightmap_cells():
-    cam = cameras.ORACLE
+@pytest.mark.parametrize("renderer", ["egl", "tiny"])
+def test_oracle_camera_pixels_are_heightmap_cells(renderer):
+    cam = cameras.for_renderer(cameras.ORACLE, renderer)
     h = np.zeros(cam.image_size) + 0.05
     depth = (cam.position[2] - h).astype(np.float32)
-    height, values, hit = heightmap.reconstruct(heightmap.world_points(depth, cam), np.arange(h.size).reshape(*h.shape, 1),
-                                                geometry.TASK_BOUNDS)
+    points = heightmap.world_points(depth, cam)
+    height, values, hit = heightmap.reconstruct(points, np.arange(h.size).reshape(*h.shape, 1), geometry.TASK_BOUNDS)
     assert hit.all()
     assert np.allclose(height, 0.05, atol=1e-4)
     # one camera pixel per cell: every pixel index appears exactly once
     assert np.array_equal(np.sort(values.reshape(-1)), np.arange(h.size))
+    # and the renderer's sample of each pixel falls on a cell centre, not on a cell border (to
+    # within the near-orthographic camera's perspective: 0.8 % of a cell at the image border)
+    frac = (points[..., :2] - geometry.TASK_BOUNDS[:2, 0]) / geometry.PIXEL_SIZE % 1.0
+    assert np.allclose(frac, 0.5, atol=0.02)
 
 
 def test_reconstruct_keeps_the_highest_point():
@@ -195,7 +200,7 @@ def test_record_cameras_and_render(tmp_path):
         assert cams["depth"].shape == (3, 480, 640) and cams["depth"].dtype == np.float32
         assert 0.3 < float(np.median(cams["depth"][0])) < 3.0
         # the observation is the fusion of exactly these images
-        color, height = heightmap.fused_heightmap(list(zip(cams["color"], cams["depth"])), cameras.REALSENSE_D415)
+        color, height = heightmap.fused_heightmap(list(zip(cams["color"], cams["depth"])), env.cameras)
         assert np.array_equal(color, obs["color"]) and np.array_equal(height, obs["height"])
         frame = env.render()
         assert frame.shape == (480, 640, 3) and frame.dtype == np.uint8
@@ -271,6 +276,34 @@ def test_bad_actions(bowl_env):
     assert "outside the workspace" in info["failure"] and info["failure"].startswith("pick x")
     assert info["steps"] == 1
     assert bowl_env.sim_steps - before < 50  # no motion was attempted
+
+
+class SatisfiedPush(Task):
+    """A push task whose goal holds from the start: any reward computed after a step is 1."""
+
+    primitive = "push"
+    ee = "spatula"
+
+    def reset(self, env, rng):
+        pose = (np.array([0.5, 0.1, 0.02]), np.array([0.0, 0.0, 0.0, 1.0]))
+        block = env.add_object(assets.path("block"), pose, "rigid", color=COLORS["red"], size=(0.04,) * 3)
+        self.add_goal([(block, 0.0)], np.ones((1, 1)), [pose], replace=False, rotations=False, metric="pose",
+                      max_reward=1.0, lang_goal="leave the red block")
+
+
+def test_failed_motion_ends_the_episode_with_reward_zero():
+    # the original: a motion that fails (its timeout) returns reward 0 and done, whatever the
+    # task's reward would be
+    env = CliportEnv(SatisfiedPush, renderer="tiny")
+    try:
+        env.reset(seed=0)
+        same = [0.5, -0.2, 0.0, 0.0]
+        obs, reward, terminated, truncated, info = env.step({"pick": same, "place": same})
+        assert "coincide" in info["failure"]
+        assert reward == 0.0 and info["reward"] == 0.0 and terminated and not truncated
+        assert not info["success"] and info["score"] == 0.0
+    finally:
+        env.close()
 
 
 def test_truncates_at_max_steps(bowl_env):

@@ -70,3 +70,39 @@ def test_language_policy_picture_with_a_custom_instruction(tmp_path, tmp_path_fa
                                    instruction="put the blue block in the red bowl")
     assert action.heatmaps["place"].shape == (4, 320, 160)
     assert imageio.imread(out).ndim == 3
+
+
+def test_gallery_sheet_with_references_and_unbuildable_tasks(tmp_path, capsys):
+    pytest.importorskip("pybullet")
+    from PIL import Image
+
+    from cliport import show
+
+    ref = tmp_path / "ref" / "align-rope"
+    ref.mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    cmap = rng.integers(0, 255, (320, 160, 3), dtype=np.uint8)
+    hmap = np.zeros((320, 160), np.float32)
+    hmap[:, 80:] = 0.05
+    np.savez(ref / "seed1_obs0.npz", cmap=cmap, hmap=hmap)
+    out = tmp_path / "gallery.png"
+    rc = show.main(["gallery", "--out", str(out), "--tasks", "align-rope", "packing-seen-google-objects-seq",
+                    "--reference", str(tmp_path / "ref"), "--renderer", "tiny", "--columns", "3"])
+    assert rc == 0, capsys.readouterr().err
+    sheet = np.asarray(Image.open(out).convert("RGB"))
+    tile_h, tile_w = 160 + show._LABEL, 2 * 320 + 4
+    assert sheet.shape == (22 + tile_h + 6, 3 * (tile_w + 6), 3)
+    y = 22 + show._LABEL
+    ours = sheet[y:y + 160, :320]
+    assert ours.std() > 10  # a rendered scene, not a blank tile
+    # the second tile is the original's observation, drawn in the same view as ours
+    x = tile_w + 6
+    assert np.array_equal(sheet[y:y + 160, x:x + 320], show.top_view(cmap))
+    height = sheet[y:y + 160, x + 324:x + 644]
+    assert np.array_equal(height, show.top_view(show._height_rgb(hmap)))
+    # the Google-objects task cannot be built without its meshes: a captioned tile, no crash
+    third = sheet[y:y + 160, 2 * x:2 * x + tile_w]
+    dark = (third < 200).any(axis=-1)
+    assert dark.any() and dark.mean() < 0.1  # text on white
+    assert "'errors': 1" in capsys.readouterr().out
+    assert show.main(["gallery", "--out", str(tmp_path / "x.png"), "--tasks", "no-such-task"]) == 1
