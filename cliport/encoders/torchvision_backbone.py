@@ -147,9 +147,14 @@ def _structure(model: str, return_nodes: tuple[str, ...] | None) -> tuple[tuple[
     """(strides, channels, kept ``features`` indices) from a meta-device build and probe."""
     from torchvision.models import get_model
 
-    net = meta_build(lambda: _strip_classifier(get_model(model, weights=None)))
+    try:
+        net = meta_build(lambda: _strip_classifier(get_model(model, weights=None)))
+        probe = torch.empty(1, 3, _PROBE, _PROBE, device="meta")
+    except (NotImplementedError, RuntimeError):  # builders that compute with tensors (RegNet): a real, small probe
+        with torch.random.fork_rng(devices=[]):
+            net = _strip_classifier(get_model(model, weights=None)).eval()
+        probe = torch.zeros(1, 3, _PROBE, _PROBE)
     kind, extractor = _plan(net, return_nodes)
-    probe = torch.empty(1, 3, _PROBE, _PROBE, device="meta")
     with torch.no_grad():
         maps = _run(kind, net, extractor, None, probe)
     strides = [_PROBE // m.shape[-1] for m in maps]

@@ -111,9 +111,18 @@ def make_timm_vit_dynamic(model: nn.Module) -> nn.Module:
     return model
 
 
+def _in_order(blocks: list[int], run) -> list[torch.Tensor]:
+    """``run(sorted distinct blocks)`` (maps in block order) rearranged to follow ``blocks``, which
+    may repeat an index or list them in any order."""
+    distinct = sorted(set(blocks))
+    maps = dict(zip(distinct, run(distinct)))
+    return [maps[b] for b in blocks]
+
+
 def timm_vit_tokens(model: nn.Module, x: torch.Tensor, blocks: list[int]) -> list[torch.Tensor]:
     """Patch-token maps ``[N, D, h, w]`` of ``blocks`` of a (dynamic) timm ViT, prefix tokens dropped."""
-    return model.forward_intermediates(x, indices=blocks, norm=False, output_fmt="NCHW", intermediates_only=True)
+    return _in_order(blocks, lambda idx: model.forward_intermediates(x, indices=idx, norm=False, output_fmt="NCHW",
+                                                                      intermediates_only=True))
 
 
 def openclip_vit_tokens(visual: nn.Module, x: torch.Tensor, blocks: list[int]) -> list[torch.Tensor]:
@@ -134,5 +143,5 @@ def openclip_vit_tokens(visual: nn.Module, x: torch.Tensor, blocks: list[int]) -
     x = x + pos
     x = visual.patch_dropout(x)
     x = visual.ln_pre(x)
-    _, inter = visual.transformer.forward_intermediates(x, indices=blocks)
+    inter = _in_order(blocks, lambda idx: visual.transformer.forward_intermediates(x, indices=idx)[1])
     return [t[:, 1:].reshape(n, gh, gw, -1).permute(0, 3, 1, 2).contiguous() for t in inter]

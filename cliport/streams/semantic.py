@@ -31,7 +31,8 @@ step  op                                          channels        resolution
 
 ``normalize`` is the one switch for the input statistics: ``encoder`` (default) uses the vision
 encoder's own ``mean``/``std`` (open_clip's preprocess config, timm's ``pretrained_cfg``,
-torchvision's weights transforms; CLIP's for ``clip_rn50``), ``clip`` and ``imagenet`` force those
+torchvision's weights transforms; CLIP's for ``clip_rn50``; CLIP's for an encoder that reports
+none, the former default), ``clip`` and ``imagenet`` force those
 statistics (``rn50_bert`` uses ``clip``, as the original fed its ImageNet ResNet50).
 """
 from __future__ import annotations
@@ -107,8 +108,8 @@ def _normalizer(choice: str, vision: nn.Module, in_channels: int, owner: str) ->
         return Normalize(choice, in_channels, rgb_only=True)
     mean, std = getattr(vision, "mean", None), getattr(vision, "std", None)
     if mean is None or std is None:
-        raise ValueError(f"{owner}: normalize 'encoder' needs the vision encoder's mean and std; it has none, "
-                         f"so set normalize to 'clip' or 'imagenet'")
+        # an encoder written before encoders reported their statistics: CLIP's, the former default
+        return Normalize("clip", in_channels, rgb_only=True)
     norm = Normalize("clip", in_channels, rgb_only=True)
     for dist, (cmean, cstd, _, _) in NORMALIZATION.items():
         if tuple(cmean) == tuple(mean) and tuple(cstd) == tuple(std):
