@@ -366,3 +366,41 @@ def test_only_the_newest_checkpoint_keeps_the_optimizer_and_resume_still_works(t
     got = [r["total"] for r in light.losses + rest.losses]
     assert got == [r["total"] for r in full.losses]
     assert [s for s, f in ckpt.list_checkpoints(tmp_path / "light") if ckpt.has_optimizer(f)] == [3]
+
+
+def _tiny_checkpoint_run(run: Path, steps: list[tuple[int, str]], keep: str) -> None:
+    model = torch.nn.Linear(64, 64)
+    model.spec = {"type": "stand-in"}  # what cliport.save stores beside the weights
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+    for step, kind in steps:
+        model(torch.ones(1, 64)).sum().backward()
+        opt.step()
+        ckpt.save_checkpoint(run, step, model, opt, {"rng": {}}, kind=kind, keep_optimizer=keep)
+
+
+def test_older_checkpoints_drop_the_optimizer_state_unless_asked(tmp_path):
+    run = tmp_path / "light"
+    _tiny_checkpoint_run(run, [(1, "checkpoints"), (2, "resume"), (3, "checkpoints"), (4, "resume")], "last")
+    folders = dict(ckpt.list_checkpoints(run))
+    assert sorted(folders) == [1, 3]
+    for folder in folders.values():  # evaluation's files are intact and still verified
+        assert not ckpt.has_optimizer(folder)
+        assert not (folder / "optimizer.safetensors").exists() and not (folder / "optimizer.json").exists()
+        assert ckpt.verify(folder)["optimizer"].startswith("removed")
+        assert (folder / "weights.safetensors").is_file() and (folder / "state.json").is_file()
+    with pytest.raises(ckpt.CheckpointError, match="step-0000003: holds no optimizer state.*--keep-optimizer all"):
+        ckpt.load_training_state(folders[3])
+    step, newest = ckpt.latest_for_resume(run)
+    assert step == 4 and ckpt.has_optimizer(newest)
+    assert ckpt.load_training_state(newest)["state"]["step"] == 4
+    assert [p.name for p in (run / "resume").iterdir() if p.is_dir()] == ["step-0000004"]
+    # A checkpoint newer than the rolling one replaces it for resuming.
+    _tiny_checkpoint_run(run, [(5, "checkpoints")], "last")
+    assert not [p for p in (run / "resume").iterdir() if p.is_dir()]
+    assert [s for s, f in ckpt.list_checkpoints(run) if ckpt.has_optimizer(f)] == [5]
+
+    full = tmp_path / "full"
+    _tiny_checkpoint_run(full, [(1, "checkpoints"), (2, "checkpoints")], "all")
+    assert all(ckpt.has_optimizer(f) for _, f in ckpt.list_checkpoints(full))
+    with pytest.raises(ValueError, match="keep_optimizer"):
+        _tiny_checkpoint_run(tmp_path / "bad", [(1, "checkpoints")], "some")
