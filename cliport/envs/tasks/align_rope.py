@@ -51,9 +51,10 @@ class AlignRope(Task):
     max_steps = 20
     pos_eps = 0.02
     primitive = "pick_place"
-    #: 2 cm lift and slow moves (the original's PickPlace(height=0.02, speed=0.001)); the gentle
-    #: descent keeps a released bead from bouncing off the table
-    primitive_options = {"height": 0.02, "speed": 0.001, "descent_step": 0.0001}
+    #: 2 cm lift and slow moves (the original's PickPlace(height=0.02, speed=0.001)) with the
+    #: core's descent; the oracle solved 2/2 train seeds (0, 1) both so and with an extra 0.1 mm
+    #: per step final descent (``descent_step=0.0001``), so that easing is not used
+    primitive_options = {"height": 0.02, "speed": 0.001}
     template = "align the rope from {direction}"
     completion = "done aligning the rope."
     #: color of the 18 middle beads (the two end beads stay white)
