@@ -145,7 +145,7 @@ def test_spec_validation_of_weights(tmp_path):
         VISION_ENCODERS.validate({"type": "clip_rn50", "precision": "fp8"})
     resolved = VISION_ENCODERS.validate({"type": "imagenet_rn50", "weights": "imagenet1k_v1"})
     assert resolved == {"type": "imagenet_rn50", "weights": "imagenet1k_v1", "frozen": True,
-                        "normalization": "imagenet", "bn_stats": "frozen"}
+                        "normalization": None, "bn_stats": "frozen"}
     with pytest.raises(SpecError, match="bn_stats"):
         VISION_ENCODERS.validate({"type": "clip_rn50", "bn_stats": "drift"})
     with pytest.raises(SpecError, match="projection"):
@@ -267,8 +267,9 @@ def test_imagenet_rn50_shapes_and_no_layer_overwrite():
 
     Decoder()
     _check_pyramid(enc(_rgb(2, 64)), 2, 64)
-    clip_norm = VISION_ENCODERS.build({"type": "imagenet_rn50", "weights": None, "normalization": "clip"})
-    assert clip_norm.mean == CLIP_MEAN and clip_norm.shared is enc.shared
+    with pytest.warns(UserWarning, match="ignored"):
+        legacy = VISION_ENCODERS.build({"type": "imagenet_rn50", "weights": None, "normalization": "clip"})
+    assert legacy.mean == IMAGENET_MEAN and legacy.shared is enc.shared
 
 
 def test_imagenet_rn50_loads_local_state_dict(tmp_path):
@@ -475,3 +476,292 @@ def test_distilbert_without_transformers_names_the_extra(bert_files, monkeypatch
     monkeypatch.setitem(sys.modules, "transformers", None)  # as if not installed
     with pytest.raises(ImportError, match=r"pip install cliport\[bert\]"):
         DistilBert(weights=None, tokenizer=bert_files["vocab"])
+
+
+# -- any encoder by spec: open_clip, timm, torchvision, Hugging Face ---------------------------------
+#
+# Every model below is built with random weights from a config the test names or writes; tiny
+# open_clip configs are registered from JSON files written here, so nothing is downloaded.
+
+TINY_TEXT_CFG = {"context_length": 16, "vocab_size": 49408, "width": 32, "heads": 2, "layers": 1}
+
+
+@pytest.fixture(scope="module")
+def tiny_open_clip(tmp_path_factory):
+    """Names of tiny open_clip models: a native ViT, a timm ViT with a register token, a timm
+    ConvNeXt and a CustomTextCLIP (SigLIP-style, separate text tower)."""
+    import json
+
+    import open_clip
+
+    root = tmp_path_factory.mktemp("open_clip_configs")
+    configs = {
+        "cliport-test-vit": {"embed_dim": 32, "vision_cfg": {"image_size": 64, "layers": 4, "width": 64,
+                                                              "head_width": 32, "patch_size": 16}},
+        "cliport-test-timm-vit": {"embed_dim": 32, "vision_cfg": {"timm_model_name": "test_vit2", "image_size": 64,
+                                                                   "timm_model_pretrained": False, "timm_pool": "avg",
+                                                                   "timm_proj": "linear"}},
+        "cliport-test-convnext": {"embed_dim": 32, "vision_cfg": {"timm_model_name": "test_convnext", "image_size": 64,
+                                                                   "timm_model_pretrained": False, "timm_pool": "",
+                                                                   "timm_proj": "linear"}},
+        "cliport-test-custom-text": {"embed_dim": 32, "custom_text": True,
+                                     "vision_cfg": {"image_size": 64, "layers": 2, "width": 64, "head_width": 32,
+                                                    "patch_size": 16}},
+    }
+    for name, cfg in configs.items():
+        cfg["text_cfg"] = dict(TINY_TEXT_CFG)
+        (root / f"{name}.json").write_text(json.dumps(cfg))
+    open_clip.add_model_config(root)
+    return list(configs)
+
+
+def _pyramid_shapes(feats, n, h, w, channels):
+    # the token grid is ceil(H/16) x ceil(W/16); the levels are x4, x2, x1 and x1/2 (rounded up) of it,
+    # which is H/4 .. H/32 whenever the sides are multiples of 32 (the decoder pads to its skips otherwise)
+    gh, gw = -(-h // 16), -(-w // 16)
+    sizes = [(4 * gh, 4 * gw), (2 * gh, 2 * gw), (gh, gw), (-(-gh // 2), -(-gw // 2))]
+    assert [tuple(f.shape) for f in feats] == [(n, c, *hw) for c, hw in zip(channels, sizes)]
+    if h % 32 == 0 and w % 32 == 0:
+        assert sizes == [(h // s, w // s) for s in (4, 8, 16, 32)]
+
+
+def test_open_clip_rn50_and_torchvision_resnet50_are_the_paper_encoders_bit_for_bit():
+    x = _rgb(2, 64, seed=11)
+    legacy = VISION_ENCODERS.build({"type": "clip_rn50", "weights": None})
+    generic = VISION_ENCODERS.build({"type": "open_clip", "model": "RN50-quickgelu", "weights": None})
+    assert generic.shared is legacy.shared  # one frozen copy serves both names
+    assert generic.out_channels == CHANNELS and generic.strides == STRIDES and generic.mean == CLIP_MEAN
+    for a, b in zip(legacy(x), generic(x)):
+        assert torch.equal(a, b)
+    old_text = TEXT_ENCODERS.build({"type": "clip_text", "weights": None})
+    new_text = TEXT_ENCODERS.build({"type": "open_clip_text", "model": "RN50-quickgelu", "weights": None})
+    assert new_text.shared is old_text.shared and (new_text.dim, new_text.token_dim) == (1024, 512)
+    texts = ["put the red block in the brown bowl", "pack the yoshi figure"]
+    a, b = old_text.encode(texts), new_text.encode(texts)
+    assert torch.equal(a.sentence, b.sentence) and torch.equal(a.tokens, b.tokens) and torch.equal(a.mask, b.mask)
+
+    imnet = VISION_ENCODERS.build({"type": "imagenet_rn50", "weights": None})
+    tv = VISION_ENCODERS.build({"type": "torchvision", "model": "resnet50", "weights": None})
+    assert tv.shared is imnet.shared and tv.out_channels == CHANNELS and tv.strides == STRIDES
+    assert tv.mean == IMAGENET_MEAN  # torchvision's DEFAULT weights' transforms
+    for a, b in zip(imnet(x), tv(x)):
+        assert torch.equal(a, b)
+
+
+def test_open_clip_vits_give_a_pyramid_at_any_input_size(tiny_open_clip):
+    import open_clip
+
+    for name, registers in (("cliport-test-vit", 1), ("cliport-test-timm-vit", None)):
+        enc = VISION_ENCODERS.build({"type": "open_clip", "model": name, "weights": None, "blocks": [0, 1, 2, -1]})
+        assert enc.strides == [4, 8, 16, 32] and enc.pyramid is not None
+        dim = 64
+        assert enc.out_channels == [dim // 4, dim // 2, dim, dim]
+        mean = tuple(open_clip.get_model_preprocess_cfg(enc.shared)["mean"])
+        assert enc.mean == mean
+        for h, w in ((320, 320), (64, 64), (320, 160), (72, 40)):  # pick (padded), place crop, unpadded, odd
+            _pyramid_shapes(enc(_rgb(1, 8)[:, :, :1, :1].expand(1, 3, h, w).contiguous() + 0.1), 1, h, w,
+                            enc.out_channels)
+        # the adapter is trainable, the ViT is not
+        params = dict(enc.named_parameters())
+        assert params and all(k.startswith("pyramid.") for k in params)
+        sum(f.sum() for f in enc(_rgb(1, 64))).backward()
+        assert all(p.grad is not None for p in params.values())
+        assert all(p.grad is None for p in enc.shared.parameters())
+    # the tokens of the native ViT at its own size are open_clip's forward_intermediates
+    enc = VISION_ENCODERS.build({"type": "open_clip", "model": "cliport-test-vit", "weights": None,
+                                 "blocks": [1, 3, 3, 3], "pyramid": "interpolate"})
+    x = _rgb(2, 64, seed=2)
+    with torch.no_grad():
+        want = enc.shared.visual.forward_intermediates(x, indices=[1, 3], intermediates_only=True)["image_intermediates"]
+    got = enc(x)
+    assert enc.out_channels == [64] * 4 and not list(enc.parameters())
+    torch.testing.assert_close(got[2], want[1])
+    torch.testing.assert_close(got[0], F_interp(want[0], 4))
+    with pytest.raises(ValueError, match="blocks"):
+        VISION_ENCODERS.build({"type": "open_clip", "model": "cliport-test-vit", "weights": None, "blocks": [9]})
+
+
+def F_interp(x, scale):
+    return torch.nn.functional.interpolate(x, scale_factor=scale, mode="bilinear", align_corners=False)
+
+
+def test_open_clip_convnext_and_custom_text_towers(tiny_open_clip):
+    enc = VISION_ENCODERS.build({"type": "open_clip", "model": "cliport-test-convnext", "weights": None})
+    assert enc.kind == "timm_cnn" and enc.strides == [4, 8, 16, 32]
+    feats = enc(_rgb(1, 64))
+    assert [f.shape[1] for f in feats] == enc.out_channels
+    assert [64 // f.shape[-1] for f in feats] == [4, 8, 16, 32]
+    text = TEXT_ENCODERS.build({"type": "open_clip_text", "model": "cliport-test-custom-text", "weights": None})
+    vision = VISION_ENCODERS.build({"type": "open_clip", "model": "cliport-test-custom-text", "weights": None})
+    assert text.shared is vision.shared
+    texts = ["put the red block in the bowl", "pack the box"]
+    feats = text.encode(texts)
+    ids = text.tokenize(texts)
+    with torch.no_grad():
+        want = text.shared.encode_text(ids)
+    assert feats.sentence.shape == (2, 32) and feats.tokens.shape == (2, 16, 32)
+    torch.testing.assert_close(feats.sentence, want)
+    assert torch.equal(feats.mask, ids != 0)
+    # trainable text tower: its own copy, without the vision tower
+    trainable = TEXT_ENCODERS.build({"type": "open_clip_text", "model": "cliport-test-vit", "weights": None,
+                                     "frozen": False})
+    assert trainable.shared_entry is None and not any(".visual." in k for k in trainable.state_dict())
+    trainable.encode(texts).sentence.sum().backward()
+    assert trainable.text.model.token_embedding.weight.grad is not None
+
+
+def test_timm_backbones_by_spec():
+    cnn = VISION_ENCODERS.build({"type": "timm", "model": "test_resnet", "weights": None})
+    assert cnn.kind == "cnn" and cnn.strides == [2, 4, 8, 16, 32]
+    feats = cnn(_rgb(2, 64))
+    assert [f.shape[1] for f in feats] == cnn.out_channels and [64 // f.shape[-1] for f in feats] == cnn.strides
+    assert cnn.mean == tuple(cnn.shared.pretrained_cfg["mean"])
+    picked = VISION_ENCODERS.build({"type": "timm", "model": "test_efficientnet", "weights": None,
+                                    "out_indices": [1, 2, 3, 4]})
+    assert picked.strides == [4, 8, 16, 32]
+    # a plain ViT with a register token and no class token (DINOv2-with-registers style)
+    vit = VISION_ENCODERS.build({"type": "timm", "model": "test_vit2", "weights": None})
+    assert vit.kind == "vit" and vit.shared.num_prefix_tokens >= 1 and vit.strides == [4, 8, 16, 32]
+    for h, w in ((320, 320), (64, 64)):
+        _pyramid_shapes(vit(_rgb(1, 8)[:, :, :1, :1].expand(1, 3, h, w).contiguous()), 1, h, w, vit.out_channels)
+    # trainable: the backbone is an ordinary module with gradients and state
+    trainable = VISION_ENCODERS.build({"type": "timm", "model": "test_resnet", "weights": None, "frozen": False})
+    assert trainable.shared_entry is None and any(k.startswith("net.") for k in trainable.state_dict())
+    trainable(_rgb(1, 32))[-1].mean().backward()
+    assert all(p.grad is not None for p in trainable.net.parameters() if p.requires_grad)
+    with pytest.raises(SpecError, match=r"vision\.model.*did you mean 'test_resnet'"):
+        VISION_ENCODERS.validate({"type": "timm", "model": "test_resnt"}, "vision")
+    with pytest.raises(SpecError, match=r"vision\.out_indices"):
+        VISION_ENCODERS.validate({"type": "timm", "model": "test_resnet", "out_indices": [7]}, "vision")
+
+
+def test_timm_local_checkpoint_and_offline_error(tmp_path, monkeypatch):
+    import timm
+    from safetensors.torch import save_file
+
+    reference = shared_mod.seeded_init(lambda: timm.create_model("test_resnet", features_only=True), seed=5).eval()
+    plain = shared_mod.seeded_init(lambda: timm.create_model("test_resnet"), seed=5)
+    path = tmp_path / "test_resnet.safetensors"
+    save_file({k: v.contiguous() for k, v in plain.state_dict().items()}, str(path))
+    reference.load_state_dict({k: v for k, v in plain.state_dict().items() if not k.startswith("fc.")}, strict=False)
+    enc = VISION_ENCODERS.build({"type": "timm", "model": "test_resnet", "weights": str(path)})
+    x = _rgb(1, 32, seed=6)
+    with torch.no_grad():
+        for got, want in zip(enc(x), reference(x)):
+            assert torch.equal(got, want)
+    from huggingface_hub import constants
+
+    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path / "empty"))
+    monkeypatch.setattr(constants, "HF_HUB_OFFLINE", True)
+    with pytest.raises(WeightsNotFoundError, match=r"semantic\.vision\.weights"):
+        VISION_ENCODERS.build({"type": "timm", "model": "resnet18.a1_in1k", "weights": "pretrained"}, "semantic.vision")
+
+
+def test_torchvision_backbones_by_spec(tmp_path):
+    from safetensors.torch import save_file
+    from torchvision.models import mobilenet_v3_small
+
+    enc = VISION_ENCODERS.build({"type": "torchvision", "model": "mobilenet_v3_small", "weights": None})
+    assert enc.kind == "features" and enc.strides == [2, 4, 8, 16, 32]
+    feats = enc(_rgb(1, 64))
+    assert [f.shape[1] for f in feats] == enc.out_channels and [64 // f.shape[-1] for f in feats] == enc.strides
+    # a local state dict loads into the same network (classifier entries ignored)
+    reference = shared_mod.seeded_init(lambda: mobilenet_v3_small(weights=None), seed=8).eval()
+    path = tmp_path / "mnv3.safetensors"
+    save_file(reference.state_dict(), str(path))
+    loaded = VISION_ENCODERS.build({"type": "torchvision", "model": "mobilenet_v3_small", "weights": str(path)})
+    x = _rgb(1, 64, seed=9)
+    with torch.no_grad():
+        h = x
+        want = []
+        for i, layer in enumerate(reference.features):
+            h = layer(h)
+            if i in loaded._take:
+                want.append(h)
+    for got, ref in zip(loaded(x), want):
+        assert torch.equal(got, ref)
+    nodes = VISION_ENCODERS.build({"type": "torchvision", "model": "regnet_x_400mf", "weights": None,
+                                   "return_nodes": ["trunk_output.block1", "trunk_output.block2",
+                                                    "trunk_output.block3", "trunk_output.block4"]})
+    assert nodes.strides == [4, 8, 16, 32] and not list(nodes.parameters())
+    assert [f.shape[1] for f in nodes(_rgb(1, 64))] == nodes.out_channels
+    with pytest.raises(SpecError, match=r"vision\.return_nodes.*return_nodes"):
+        VISION_ENCODERS.validate({"type": "torchvision", "model": "regnet_x_400mf"}, "vision")
+    with pytest.raises(SpecError, match=r"vision\.weights.*IMAGENET1K_V1"):
+        VISION_ENCODERS.validate({"type": "torchvision", "model": "resnet18", "weights": "IMAGENET9K"}, "vision")
+
+
+def test_imagenet_rn50_normalization_is_a_legacy_no_op():
+    with pytest.warns(UserWarning, match="normalize"):
+        enc = VISION_ENCODERS.build({"type": "imagenet_rn50", "weights": None, "normalization": "clip"})
+    assert enc.mean == IMAGENET_MEAN  # what the stream's normalize: encoder would use
+
+
+@pytest.fixture(scope="module")
+def tiny_bert_dir(tmp_path_factory):
+    transformers = pytest.importorskip("transformers")
+    root = tmp_path_factory.mktemp("hf_bert")
+    vocab = root / "vocab.txt"
+    vocab.write_text("\n".join(["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]", *WORDS]) + "\n")
+    tok = transformers.BertTokenizer(str(vocab), do_lower_case=True)
+    config = transformers.BertConfig(vocab_size=64, hidden_size=32, num_hidden_layers=2, num_attention_heads=4,
+                                     intermediate_size=64, max_position_embeddings=64)
+    model = shared_mod.seeded_init(lambda: transformers.BertModel(config), seed=4).eval()
+    model.save_pretrained(str(root / "model"))
+    tok.save_pretrained(str(root / "model"))
+    return {"dir": str(root / "model"), "reference": model, "tokenizer": tok}
+
+
+@pytest.mark.parametrize("pooling", ["cls", "mean", "eos"])
+def test_hf_text_pooling_from_a_local_directory(tiny_bert_dir, pooling):
+    enc = TEXT_ENCODERS.build({"type": "hf_text", "model": tiny_bert_dir["dir"], "pooling": pooling,
+                               "projection": 16})
+    texts = ["put the red block in the brown bowl.", "pack all blue blocks"]
+    feats = enc.encode(texts)
+    assert (enc.dim, enc.token_dim) == (16, 32) and feats.sentence.shape == (2, 16)
+    for i, text in enumerate(texts):
+        ids = tiny_bert_dir["tokenizer"](text, return_tensors="pt")["input_ids"]
+        with torch.no_grad():
+            hidden = tiny_bert_dir["reference"](input_ids=ids).last_hidden_state[0]
+        pooled = {"cls": hidden[0], "mean": hidden.mean(0), "eos": hidden[-1]}[pooling]
+        n = ids.shape[1]
+        torch.testing.assert_close(feats.tokens[i, :n], hidden, rtol=1e-5, atol=1e-5)
+        assert feats.mask[i, :n].all() and not feats.mask[i, n:].any()
+        with torch.no_grad():
+            torch.testing.assert_close(feats.sentence[i], enc.projection(pooled), rtol=1e-5, atol=1e-5)
+    # frozen: hidden from the optimizer, shared, encodings cached; the projection trains
+    assert {n for n, _ in enc.named_parameters()} == {"projection.weight", "projection.bias"}
+    other = TEXT_ENCODERS.build({"type": "hf_text", "model": tiny_bert_dir["dir"], "pooling": pooling})
+    assert other.shared is enc.shared and other.dim == 32
+    cache = enc.shared_entry.cache(f"hf_text:{pooling}:{shared_mod.source_id(tiny_bert_dir['dir'])}")
+    misses = cache.misses
+    enc.encode(texts).sentence.sum().backward()
+    assert cache.misses == misses and enc.projection.weight.grad is not None
+    assert all(p.grad is None for p in enc.shared.parameters())
+
+
+def test_hf_text_t5_encoder_from_a_config_and_offline_errors(tiny_bert_dir, tmp_path, monkeypatch):
+    t5 = TEXT_ENCODERS.build({"type": "hf_text", "model": "t5-tiny-test", "weights": None,
+                              "tokenizer": tiny_bert_dir["dir"], "pooling": "eos",
+                              "config": {"model_type": "t5", "vocab_size": 64, "d_model": 32, "d_kv": 8,
+                                         "d_ff": 64, "num_layers": 2, "num_heads": 4}})
+    assert type(t5.shared).__name__ == "T5Stack" and t5.token_dim == 32  # the encoder only
+    assert t5.encode(["put the block in the bowl"]).sentence.shape == (1, 32)
+    from huggingface_hub import constants
+
+    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path))
+    with pytest.raises(WeightsNotFoundError) as info:
+        TEXT_ENCODERS.build({"type": "hf_text", "model": "cliport-no-such/model", "weights": None}, "semantic.text")
+    assert "semantic.text.model" in str(info.value) and "model_type" in str(info.value)
+    lazy = TEXT_ENCODERS.build({"type": "hf_text", "model": tiny_bert_dir["dir"], "tokenizer": "cliport-no-such/tok"})
+    with pytest.raises(WeightsNotFoundError, match="save_pretrained"):
+        lazy.encode(["put the block"])  # the tokenizer is loaded on first use, with a clear error
+
+
+def test_open_clip_spec_errors_name_the_path():
+    with pytest.raises(SpecError, match=r"vision\.model.*did you mean.*'ViT-B-16'"):
+        VISION_ENCODERS.validate({"type": "open_clip", "model": "ViT-B-61"}, "vision")
+    with pytest.raises(SpecError, match=r"vision\.weights.*webli"):
+        VISION_ENCODERS.validate({"type": "open_clip", "model": "ViT-B-16-SigLIP2", "weights": "openai"}, "vision")
+    with pytest.raises(SpecError, match=r"text\.weights"):
+        TEXT_ENCODERS.validate({"type": "open_clip_text", "model": "RN101", "weights": "laion"}, "text")

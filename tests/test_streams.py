@@ -381,11 +381,74 @@ def test_lingunet_lateral_errors():
 
 
 def test_imagenet_normalisation_switch():
-    clip = stream({"type": "lingunet", "vision": VISION}, 1)
+    clip = stream({"type": "lingunet", "vision": VISION, "normalize": "clip"}, 1)
     imnet = stream({"type": "lingunet", "vision": VISION, "normalize": "imagenet"}, 1)
     assert clip.normalize.dist == "clip" and imnet.normalize.dist == "imagenet"
     with pytest.raises(SpecError, match="normalize"):
         STREAMS.validate({"type": "lingunet", "vision": VISION, "normalize": "franka"}, "semantic")
+
+
+class StridedVision(nn.Module):
+    """An encoder with another layout: maps at strides 2, 4, 8, 16, 32 (timm ResNets, EfficientNets)
+    or, with ``drop4``, without the stride-4 map; reports strides at spec time too."""
+
+    def __init__(self, *, drop4: bool = False, scale: float = 1.0):
+        super().__init__()
+        self.strides = [2, 8, 16, 32] if drop4 else [2, 4, 8, 16, 32]
+        self.out_channels = [8, 24, 40, 80, 160][: len(self.strides)] if not drop4 else [8, 40, 80, 160]
+        self.mean, self.std = (0.5, 0.5, 0.5), (0.25 * scale, 0.25, 0.25)
+        self.proj = nn.ModuleList(nn.Conv2d(3, c, 1) for c in self.out_channels)
+
+    @classmethod
+    def spec_strides(cls, node):
+        return [2, 8, 16, 32] if node["drop4"] else [2, 4, 8, 16, 32]
+
+    def forward(self, rgb):
+        return [conv(F.avg_pool2d(rgb, s)) for conv, s in zip(self.proj, self.strides)]
+
+
+if "test_strided_vision" not in VISION_ENCODERS:
+    VISION_ENCODERS.register("test_strided_vision")(StridedVision)
+
+
+def test_decoder_sizes_itself_from_strides_and_channels():
+    spec = {"type": "lingunet", "vision": {"type": "test_strided_vision"}, "text": TEXT}
+    net = stream(spec, 2)
+    # the last map at each of strides 4, 8, 16, 32: indices 1..4, channels 24, 40, 80, 160
+    assert net._levels == [1, 2, 3, 4]
+    assert net.conv1[0].in_channels == 160 and net.conv1[0].out_channels == 80
+    assert [up.conv.net[0].in_channels for up in net.ups] == [80 + 80, 40 + 40, 20 + 24]
+    x = raw_input(2, 64, 64)
+    out, _ = net(x, ["put the red block", "pack the box"])
+    assert out.shape == (2, 2, 64, 64)
+    out.sum().backward()
+    assert net.conv1[0].weight.grad is not None
+    woskip = stream({"type": "unet_woskip", "vision": {"type": "test_strided_vision"}}, 1)
+    assert woskip.decoder[0].in_channels == 160 and woskip(x)[0].shape == (2, 1, 64, 64)
+
+
+def test_encoder_without_a_needed_stride_fails_at_spec_validation():
+    vision = {"type": "test_strided_vision", "drop4": True}
+    with pytest.raises(SpecError) as info:
+        STREAMS.validate({"type": "lingunet", "vision": vision}, "streams.semantic")
+    assert info.value.path == "streams.semantic.vision"
+    assert "strides [2, 8, 16, 32]" in str(info.value) and "stride 4 missing" in str(info.value)
+    # unet_woskip reads only the stride-32 map, so the same encoder serves it
+    STREAMS.validate({"type": "unet_woskip", "vision": vision}, "streams.semantic")
+
+
+def test_normalize_encoder_uses_the_encoders_statistics():
+    tiny = stream({"type": "lingunet", "vision": VISION}, 1)
+    assert tiny.normalize.dist == "clip"  # TinyVision reports CLIP's statistics: the very same numbers
+    torch.testing.assert_close(tiny.normalize.mean, stream({"type": "lingunet", "vision": VISION,
+                                                            "normalize": "clip"}, 1).normalize.mean, rtol=0, atol=0)
+    own = stream({"type": "lingunet", "vision": {"type": "test_strided_vision", "scale": 2.0}}, 1)
+    assert own.normalize.dist == "encoder"
+    x = raw_input(1, 32, 32)
+    torch.testing.assert_close(own.normalize(x), (x[:, :3] / 255 - 0.5) / torch.tensor([0.5, 0.25, 0.25]).view(1, 3, 1, 1))
+    forced = stream({"type": "lingunet", "vision": {"type": "test_strided_vision"}, "normalize": "imagenet"}, 1)
+    assert forced.normalize.dist == "imagenet"
+    assert "normalize" not in {k.split(".")[0] for k in own.state_dict()}  # statistics are not checkpointed
 
 
 # --------------------------------------------------------------------------------------------
