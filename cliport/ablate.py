@@ -215,7 +215,7 @@ def _group_tasks(name: str, split: str) -> list[str]:
     return list(fn(name, split))
 
 
-def _ensure_demos(data_dir: Path, task: str, split: str, n: int, workers: int) -> None:
+def _ensure_demos(data_dir: Path, task: str, split: str, n: int, workers: int, parallel: dict | None = None) -> None:
     from cliport import data
 
     have = 0
@@ -225,7 +225,7 @@ def _ensure_demos(data_dir: Path, task: str, split: str, n: int, workers: int) -
         have = 0
     if have < n:
         print(f"[demos] {task} {split}: {have} stored, generating up to {n}", flush=True)
-        data.generate(task, split, n, data_dir, workers=workers)
+        data.generate(task, split, n, data_dir, workers=workers, **(parallel or {}))
 
 
 def _cell_finished(run: Path, task: str) -> bool:
@@ -241,8 +241,10 @@ def _cell_finished(run: Path, task: str) -> bool:
 
 
 def run_cell(table: Table, row: Row, task: str, demos: int, seed: int, out: Path, data_dir: Path,
-             progress: bool = True) -> dict:
-    """All four phases of one cell; returns its record."""
+             progress: bool = True, parallel: dict | None = None) -> dict:
+    """All four phases of one cell; returns its record. ``parallel`` (``backend``, ``address``,
+    ``max_retries``) says where demo generation and evaluation run (:mod:`cliport.backends`)."""
+    parallel = dict(parallel or {})
     from cliport import evaluate as ev
     from cliport import train as tr
 
@@ -259,18 +261,18 @@ def run_cell(table: Table, row: Row, task: str, demos: int, seed: int, out: Path
         for t in _group_tasks(train_task, "train"):
             if available is not None and t not in available:
                 raise RuntimeError(f"task not available: {t!r} (in {train_task!r}) is not a task of this simulator")
-            _ensure_demos(data_dir, t, "train", max(int(table.data["train"]), demos), workers)
-        _ensure_demos(data_dir, task, "val", int(table.data["val"]), workers)
-        _ensure_demos(data_dir, task, "test", int(table.data["test"]), workers)
+            _ensure_demos(data_dir, t, "train", max(int(table.data["train"]), demos), workers, parallel)
+        _ensure_demos(data_dir, task, "val", int(table.data["val"]), workers, parallel)
+        _ensure_demos(data_dir, task, "test", int(table.data["test"]), workers, parallel)
         settings = {**table.train, **row.train}
         tr.train(row.preset, train_task, demos, int(settings["steps"]), run,
                  batch_size=int(settings.get("batch_size", 1)), overrides=table.overrides + row.overrides,
                  data_dir=data_dir, seed=seed, save_steps=settings.get("save_steps"),
                  amp=settings.get("amp"), progress=progress)
         ev.evaluate(run, task, "val", int(table.eval["val_episodes"]), "all", data_dir=data_dir,
-                    workers=int(table.eval.get("workers", 1)), progress=progress)
+                    workers=int(table.eval.get("workers", 1)), progress=progress, **parallel)
         ev.evaluate(run, task, "test", int(table.eval["test_episodes"]), "best", data_dir=data_dir,
-                    workers=int(table.eval.get("workers", 1)), progress=progress)
+                    workers=int(table.eval.get("workers", 1)), progress=progress, **parallel)
     val = ckpt.read_json(ev.summary_path(run, task, "val"))
     test = ckpt.read_json(ev.summary_path(run, task, "test"))
     rec.update({"status": "done", "best_step": val["best"]["step"], "val": val["best"]["score"],
@@ -279,7 +281,7 @@ def run_cell(table: Table, row: Row, task: str, demos: int, seed: int, out: Path
 
 
 def run_table(table: Table, out: str | Path, data_dir: str | Path | None = None,
-              progress: bool = True) -> list[dict]:
+              progress: bool = True, parallel: dict | None = None) -> list[dict]:
     """Run (or resume) every cell, then write the outputs. Returns the cell records."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -297,7 +299,7 @@ def run_table(table: Table, out: str | Path, data_dir: str | Path | None = None,
                     i += 1
                     print(f"[{i}/{total}] {row.label} | {task} | {demos} demos | seed {seed}", flush=True)
                     try:
-                        cells.append(run_cell(table, row, task, demos, seed, out, data_dir, progress))
+                        cells.append(run_cell(table, row, task, demos, seed, out, data_dir, progress, parallel))
                     except Exception as e:  # a failed cell is recorded and reported, never hidden
                         msg = f"{type(e).__name__}: {e}"
                         print(f"  FAILED: {msg}", file=sys.stderr, flush=True)
@@ -454,6 +456,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=None, help="output folder (default: ablate-<name>[-<scale>])")
     p.add_argument("--data", default=None, help="dataset root (default: OUT/data)")
     p.add_argument("--no-progress", action="store_true")
+    from cliport.backends import add_arguments as add_backend_arguments
+
+    add_backend_arguments(p)
     args = p.parse_args(argv)
     try:
         table = load_table(args.table, args.scale)
@@ -461,7 +466,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"cliport ablate: {e}", file=sys.stderr)
         return 2
     out = Path(args.out or f"ablate-{table.name}" + (f"-{table.scale}" if table.scale else ""))
-    cells = run_table(table, out, args.data, progress=not args.no_progress)
+    cells = run_table(table, out, args.data, progress=not args.no_progress,
+                      parallel={"backend": args.backend, "address": args.address, "max_retries": args.max_retries})
     print(markdown_table(table, cells))
     failed = [c for c in cells if c.get("status") == "failed"]
     print(f"results: {out / 'table.md'}, {out / 'table.csv'}, {out / 'average.png'}")

@@ -246,12 +246,14 @@ def best_checkpoint(run_dir, task: str) -> int:
 def evaluate(run_dir, task: str, split: str = "val", episodes: int = 100,
              checkpoint: str | int | None = None, workers: int = 1,
              data_dir: str | os.PathLike | None = None, device: str | None = None,
-             progress: bool = True, rescore: bool = False) -> dict:
+             progress: bool = True, rescore: bool = False, backend: str = "local",
+             address: str | None = None, max_retries: int = 2) -> dict:
     """Score checkpoints of ``run_dir`` on ``episodes`` stored scenes of ``task``/``split``.
 
     ``checkpoint``: ``all`` (default on val), ``best`` (default on test: the best validation
     checkpoint), ``last`` or a step number. Checkpoints already scored on the same seeds are
-    not run again unless ``rescore``. Returns the split's summary.
+    not run again unless ``rescore``. Returns the split's summary. ``backend="ray"`` runs the
+    episode workers on Ray (``address``, ``max_retries``: :mod:`cliport.backends`).
     """
     run_dir = Path(run_dir)
     if split not in SPLITS:
@@ -289,7 +291,8 @@ def evaluate(run_dir, task: str, split: str = "val", episodes: int = 100,
             out = result_path(run_dir, task, split, step)
             rec = None if rescore else _read_result(out, seeds)
             if rec is None:
-                results = _score(folder, task, split, seeds, data_dir, device, workers, bar)
+                results = _score(folder, task, split, seeds, data_dir, device, workers, bar,
+                                 backend=backend, address=address, max_retries=max_retries)
                 rec = _record(task, split, step, folder, results)
                 ckpt.atomic_write_json(out, rec)
             elif bar is not None:
@@ -318,11 +321,12 @@ def evaluate(run_dir, task: str, split: str = "val", episodes: int = 100,
 
 
 def _score(folder: Path, task: str, split: str, seeds: list[int], data_dir: Path, device,
-           workers: int, bar) -> list[EpisodeResult]:
+           workers: int, bar, backend: str = "local", address: str | None = None,
+           max_retries: int = 2) -> list[EpisodeResult]:
     workers = max(1, min(int(workers or 1), len(seeds)))
-    if workers == 1:
+    if workers == 1 and backend == "local":
         return _run_seeds(folder, task, split, seeds, data_dir, device, bar=bar)
-    import multiprocessing as mp
+    from cliport import backends
 
     _load_policy(folder, device)  # fail here, with the file named, rather than in every worker
     chunks = [list(c) for c in np.array_split(np.asarray(seeds), workers) if len(c)]
@@ -331,8 +335,10 @@ def _score(folder: Path, task: str, split: str, seeds: list[int], data_dir: Path
     results: list[EpisodeResult] = []
     from cliport.data.demos import simulator_worker_init
 
-    with mp.get_context("spawn").Pool(len(jobs), initializer=simulator_worker_init, initargs=(os.getpid(),)) as pool:
-        for chunk in pool.imap(_episodes_worker, jobs):
+    parent = os.getpid() if backends.watches_parent(backend) else None
+    with backends.executor(backend, len(jobs), initializer=simulator_worker_init, initargs=(parent,),
+                           address=address, max_retries=max_retries) as pool:
+        for chunk in pool.map(_episodes_worker, jobs):
             results.extend(EpisodeResult(**r) for r in chunk)
             if bar is not None:
                 bar.update(len(chunk))
@@ -369,6 +375,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default=None)
     p.add_argument("--rescore", action="store_true", help="score again even if results exist")
     p.add_argument("--no-progress", action="store_true")
+    from cliport.backends import add_arguments as add_backend_arguments
+
+    add_backend_arguments(p)
     return p
 
 
@@ -377,7 +386,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         summary = evaluate(args.run, args.task, args.split, args.episodes, args.checkpoint,
                            workers=args.workers, data_dir=args.data, device=args.device,
-                           progress=not args.no_progress, rescore=args.rescore)
+                           progress=not args.no_progress, rescore=args.rescore,
+                           backend=args.backend, address=args.address, max_retries=args.max_retries)
     except (ckpt.CheckpointError, FileNotFoundError, ValueError) as e:
         print(f"cliport eval: {e}", file=sys.stderr)
         return 1

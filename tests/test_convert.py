@@ -367,22 +367,25 @@ def test_full_cliport_layout_with_drifted_batchnorm(tmp_path, foreign_classes):
 
 
 @pytest.mark.slow
-def test_full_clip_only_layout_identical_copies_stored_once(tmp_path, foreign_classes):
+@pytest.mark.parametrize("drift_fcn", [None, "transport.query_stream_one"])
+def test_full_clip_only_layout(tmp_path, foreign_classes, drift_fcn):
+    """Identical CLIP copies are stored once (one shared frozen encoder from the file); drifted
+    BatchNorm statistics give each stream its private copy."""
     from cliport.convert.checkpoint import convert_checkpoint
 
     src = tmp_path / "clip_only.ckpt"
-    write_synthetic(src, "clip_only", foreign_classes, seed=1)
+    write_synthetic(src, "clip_only", foreign_classes, drift_fcn=drift_fcn, seed=1)
     _forget()
     folder = convert_checkpoint(src, tmp_path / "run", precision="fp32")
     report = json.loads((tmp_path / "run" / "conversion.json").read_text())
-    assert report["preset"] == "clip_only" and report["clip"]["drifted_buffers"] == []
-    assert not any("bn_stats" in s for s in report["switches"])
-    # The CLIP weights are not in the policy's own weights: one shared frozen copy from the file.
+    assert report["preset"] == "clip_only"
+    assert bool(report["clip"]["drifted_buffers"]) == (drift_fcn is not None)
+    assert any("bn_stats=update" in s for s in report["switches"]) == (drift_fcn is not None)
     from safetensors import safe_open
 
     with safe_open(str(folder / "weights.safetensors"), "pt") as f:
-        assert not any("visual" in k for k in f.keys())
-    _check_converted(src, folder, "clip_only", None)
+        assert any(".vision.visual." in k for k in f.keys()) == (drift_fcn is not None)
+    _check_converted(src, folder, "clip_only", drift_fcn)
 
 
 @pytest.mark.slow

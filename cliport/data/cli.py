@@ -35,6 +35,9 @@ def demos_main(argv: list[str]) -> int:
     parser.add_argument("--env-factory", default=None, metavar="MODULE:FUNCTION",
                         help="build environments with FUNCTION(task, split, **options) instead of cliport.envs.make")
     parser.add_argument("--no-progress", action="store_true")
+    from cliport.backends import add_arguments as add_backend_arguments
+
+    add_backend_arguments(parser)
     args = parser.parse_args(argv)
 
     from cliport.data.demos import GenerationError, generate
@@ -52,6 +55,7 @@ def demos_main(argv: list[str]) -> int:
             max_consecutive_failures=args.max_consecutive_failures,
             max_failures=args.max_failures,
             progress=not args.no_progress,
+            backend=args.backend, address=args.address, max_retries=args.max_retries,
         )
     except (GenerationError, ValueError) as e:
         print(f"cliport demos: error: {e}", file=sys.stderr)

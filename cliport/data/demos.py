@@ -323,8 +323,10 @@ def check_task_name(task: str) -> None:
 
 
 def simulator_worker_init(parent_pid: int) -> None:
-    """Initializer for pools of simulator workers: end with the parent, import PyBullet quietly."""
-    exit_with_parent(parent_pid)
+    """Initializer for pools of simulator workers: end with the parent (unless ``parent_pid`` is
+    None, as for Ray actors), import PyBullet quietly."""
+    if parent_pid is not None:
+        exit_with_parent(parent_pid)
     quiet_simulator_import()
 
 
@@ -581,6 +583,9 @@ def generate(
     max_failures: int | None = None,
     max_actions: int | None = None,
     progress: bool = True,
+    backend: str = "local",
+    address: str | None = None,
+    max_retries: int = 2,
 ) -> GenerationReport:
     """Generate (or complete) ``n`` successful oracle episodes of ``task`` into ``out/<task>-<split>``.
 
@@ -589,6 +594,8 @@ def generate(
     string. With ``workers > 1`` each of the ``workers`` spawned processes builds one env.
     Generation stops with :class:`GenerationError` after ``max_consecutive_failures`` failures
     in a row or ``max_failures`` in total (default ``max(100, 2 * n)``), counted in seed order.
+    ``backend="ray"`` runs the workers as Ray actors (``address``, ``max_retries``: see
+    :mod:`cliport.backends`); the saved episodes are the same files.
     """
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
@@ -658,7 +665,7 @@ def generate(
         attempted: list[int] = []
         try:
             if error is None and next_k != -1:
-                if workers == 1:
+                if workers == 1 and backend == "local":
                     _worker_init(task, split, env_factory, env_options, [], own_process=False)
                     try:
                         while error is None and next_k != -1:
@@ -676,12 +683,13 @@ def generate(
                             env.close()
                         _WORKER.clear()
                 else:
-                    ctx = multiprocessing.get_context("spawn")
-                    with cf.ProcessPoolExecutor(
-                        max_workers=workers,
-                        mp_context=ctx,
-                        initializer=_worker_init,
-                        initargs=(task, split, env_factory, env_options, sys_path, True, os.getpid()),
+                    from cliport import backends
+
+                    parent = os.getpid() if backends.watches_parent(backend) else None
+                    with backends.executor(
+                        backend, workers, mp_context=multiprocessing.get_context("spawn"), address=address,
+                        max_retries=max_retries, initializer=_worker_init,
+                        initargs=(task, split, env_factory, env_options, sys_path, True, parent),
                     ) as pool:
                         futures: dict[cf.Future, int] = {}
                         try:
