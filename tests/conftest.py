@@ -18,3 +18,19 @@ def _torch_threads():
     threads = 1 if os.environ.get("PYTEST_XDIST_WORKER") else min(2, os.cpu_count() or 1)
     torch.set_num_threads(max(1, threads))
     yield
+
+
+@pytest.fixture(autouse=True)
+def _return_freed_memory():
+    """After each test, give the memory its tensors freed back to the OS. Without it a worker
+    keeps the resident size of its largest test (10.6 GB after the full-size preset tests), and
+    the other worker's next large test was killed for memory (two workers share 24 GiB)."""
+    yield
+    import ctypes
+    import gc
+
+    gc.collect()
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # pragma: no cover - not glibc
+        pass

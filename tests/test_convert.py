@@ -326,11 +326,12 @@ def _check_converted(src: Path, folder: Path, preset: str, drift_fcn: str | None
                 checked.add(where)
                 continue
             fcn, suffix = where.split("|")
-            if fcn == first_copy:  # the CLIP file holds the first stream's copy
-                assert torch.equal(clip_file[clip_encoder_key(suffix)], written), key
+            if fcn == first_copy:  # the CLIP file holds the first stream's copy, in its precision
+                stored = clip_file[clip_encoder_key(suffix)]
+                assert torch.equal(stored, written.to(stored.dtype)), key
             if drift_fcn is not None and suffix.startswith("visual."):
                 target = f"{fcn}.vision.{clip_encoder_key(suffix)}"
-                assert torch.equal(ours[target], written), key
+                assert torch.equal(ours[target], written.to(ours[target].dtype)), key
                 checked.add(target)
     assert checked == set(ours)  # every tensor of the converted policy came from the file
 

@@ -300,9 +300,9 @@ def logits(policy, batch):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name, overrides", [
-    ("cliport", ["streams.semantic.vision={type: open_clip, model: RN50-quickgelu}",
-                 "streams.semantic.text={type: open_clip_text, model: RN50-quickgelu}"]),
-    ("rn50_bert", ["streams.semantic.vision={type: torchvision, model: resnet50}"]),
+    ("cliport", ["streams.semantic.vision={type: open_clip, model: RN50-quickgelu, weights: null}",
+                 "streams.semantic.text={type: open_clip_text, model: RN50-quickgelu, weights: null}"]),
+    ("rn50_bert", ["streams.semantic.vision={type: torchvision, model: resnet50, weights: null}"]),
 ])
 def test_generic_encoders_reproduce_the_paper_presets(name, overrides, vocab_file):
     """The paper's encoders (clip_rn50, clip_text, imagenet_rn50) are the generic families with

@@ -215,7 +215,8 @@ def test_corrupted_checkpoint_names_the_file(tmp_path, tmp_path_factory):
     with pytest.raises(ckpt.CheckpointError, match="weights.safetensors"):
         ckpt.verify(folder)
     with pytest.raises(ckpt.CheckpointError, match="weights.safetensors"):
-        tr.train("transporter", TASK, 2, 3, copy, overrides=TINY_TRANSPORTER, save_steps=[1, 2], progress=False)
+        tr.train("transporter", TASK, 2, 3, copy, overrides=TINY_TRANSPORTER, save_steps=[1, 2], progress=False,
+                 data_dir=e2e_data(tmp_path_factory.getbasetemp()))
     # A truncated file and a missing manifest are named too.
     opt = folder / "optimizer.safetensors"
     opt.write_bytes(opt.read_bytes()[:10])
