@@ -211,6 +211,35 @@ def test_plain_pickles_of_numpy_data():
         restricted_loads(pickle.dumps(_CallsSystem("/nonexistent/x")))
 
 
+def test_data_only_pickles(tmp_path, foreign_classes):
+    """``data_only`` (the original datasets): numpy data in both module spellings (numpy 1.x
+    wrote ``numpy.core``, numpy 2 writes ``numpy._core``); any other global is refused, called
+    or not, and no placeholder is made."""
+    from cliport.convert.unpickle import restricted_load
+
+    data = [np.zeros((2, 3), np.float32), np.asfortranarray(np.ones((2, 2))), np.float64(2.5), np.int64(-3),
+            np.bool_(True), {3: ((0.1, 0.2, 0.3), (0, 0, 0, 1)), "lang_goal": "x"}, None, b"ab", [1.5, "s"]]
+    for protocol in range(6):
+        raw = pickle.dumps(data, protocol=protocol)
+        for spelling in ((b"numpy._core", b"numpy.core") if protocol < 3 else (b"", b"")):
+            path = tmp_path / f"p{protocol}.pkl"  # text GLOBALs below protocol 3: respelled in place
+            path.write_bytes(raw.replace(b"numpy._core", spelling) if spelling else raw)
+            got = restricted_load(path, data_only=True)
+            for a, b in zip(got[:2], data[:2]):
+                np.testing.assert_array_equal(a, b)
+                assert a.dtype == b.dtype and a.flags.f_contiguous == b.flags.f_contiguous
+            assert got[2:] == data[2:]
+    marker = tmp_path / "ran"
+    for obj, name in ((_CallsSystem(marker), "system"), (OrderedDict(a=1), "collections.OrderedDict"),
+                      (foreign_classes.Thing(), "somepkg.things.Thing"), ({"t": torch.zeros(2)}, "torch")):
+        with pytest.raises(UnsafePickleError, match=name) as err:
+            restricted_loads(pickle.dumps(obj), source="ep.pkl", data_only=True)
+        assert str(err.value).startswith("ep.pkl: ") and "refused" in str(err.value)
+    assert not marker.exists()
+    # without data_only the same foreign instance still becomes an inert placeholder
+    assert isinstance(restricted_loads(pickle.dumps(foreign_classes.Thing())), Placeholder)
+
+
 @pytest.mark.parametrize("keep", [0.5, 0.98, 20])
 def test_a_truncated_file_names_itself(tmp_path, keep):
     path = tmp_path / "model.ckpt"

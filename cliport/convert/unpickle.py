@@ -10,8 +10,10 @@ say, ``os.system``) is refused with :class:`UnsafePickleError` naming the file a
 :func:`read_torch_checkpoint` reads a ``torch.save`` zip archive (``*/data.pkl`` plus one
 entry per storage) with this unpickler; tensors come back as :class:`LazyTensor` references
 whose bytes are read only when :meth:`LazyTensor.load` is called, so a 1.6 GB checkpoint is
-not held in memory at once. :func:`restricted_load` reads a plain pickle file (the original
-datasets) with the same rules.
+not held in memory at once. :func:`restricted_load` reads a plain pickle file with the same
+rules; with ``data_only=True`` (the original datasets) the rules are stricter still: the file
+may hold numpy arrays and scalars, lists, dicts, tuples, numbers, strings, bytes and None, and
+a reference to anything else, called or not, is refused (no placeholders are made).
 """
 from __future__ import annotations
 
@@ -308,6 +310,12 @@ _SAFE_VALUES: dict[tuple[str, str], Any] = {
     ("torch", "Tensor"): _TENSOR_TYPE,
     ("torch.nn.parameter", "Parameter"): _PARAMETER_TYPE,
 }
+# What a data file (``data_only``) may refer to: numpy's array, dtype and scalar reconstructors
+# (both the ``numpy.core`` and the ``numpy._core`` spellings) and protocol 2's spelling of bytes.
+_DATA_CALLS: dict[tuple[str, str], Any] = {
+    key: value for key, value in _SAFE_CALLS.items() if key[0].split(".")[0] in ("numpy", "_codecs")
+}
+_DATA_VALUES: dict[tuple[str, str], Any] = {("numpy", "ndarray"): np.ndarray}
 # Framework packages whose classes are "called" in their pickles only to rebuild plain values
 # (enums, flags); a call to one of them yields an inert placeholder, never runs it.
 _INERT_CALL_PACKAGES = ("pytorch_lightning.", "lightning.", "lightning_fabric.", "omegaconf.", "torchmetrics.")
@@ -321,12 +329,18 @@ def _is_class_name(name: str) -> bool:
 
 
 class RestrictedUnpickler(pickle.Unpickler):
-    """A :class:`pickle.Unpickler` that never imports or runs code named by the pickle."""
+    """A :class:`pickle.Unpickler` that never imports or runs code named by the pickle.
 
-    def __init__(self, file: BinaryIO, *, source: str = "<pickle>", storages: "_ZipReader | None" = None):
+    ``data_only``: resolve only numpy's reconstructors (see :data:`_DATA_CALLS`); any other
+    global is refused when the pickle names it, and persistent ids (storages) are refused.
+    """
+
+    def __init__(self, file: BinaryIO, *, source: str = "<pickle>", storages: "_ZipReader | None" = None,
+                 data_only: bool = False):
         super().__init__(file)
         self.source = source
         self.storages = storages
+        self.data_only = data_only
         self.placeholders: set[str] = set()
         self._storage_cache: dict[str, _Storage] = {}
 
@@ -337,6 +351,15 @@ class RestrictedUnpickler(pickle.Unpickler):
         elif module in _compat_pickle.IMPORT_MAPPING:
             module = _compat_pickle.IMPORT_MAPPING[module]
         key = (module, name)
+        if self.data_only:
+            if key in _DATA_CALLS:
+                return _DATA_CALLS[key]
+            if key in _DATA_VALUES:
+                return _DATA_VALUES[key]
+            raise UnsafePickleError(
+                f"{self.source}: the pickle refers to {module}.{name}, which this reader never imports or runs; "
+                f"the file is refused (a data file may hold only numpy arrays and scalars, lists, dicts, tuples, "
+                f"numbers, strings and None)")
         if key in _SAFE_CALLS:
             return _SAFE_CALLS[key]
         if key in _SAFE_VALUES:
@@ -355,6 +378,9 @@ class RestrictedUnpickler(pickle.Unpickler):
         return _Refused(f"{module}.{name}", self.source)
 
     def persistent_load(self, pid):
+        if self.data_only:
+            raise UnsafePickleError(f"{self.source}: the pickle refers to external storage {pid!r}; a data file "
+                                    f"is self-contained, so it is refused")
         if not (isinstance(pid, tuple) and len(pid) == 5 and pid[0] == "storage"):
             raise UnsafePickleError(f"{self.source}: unsupported persistent id {pid!r}")
         _, storage_type, key, _location, numel = pid
@@ -403,18 +429,21 @@ def _guarded_type(placeholder: type, source: str) -> type:
     return _GUARDED[key]
 
 
-def restricted_loads(data: bytes, *, source: str = "<bytes>") -> Any:
-    return _run(RestrictedUnpickler(io.BytesIO(data), source=source), source)
+def restricted_loads(data: bytes, *, source: str = "<bytes>", data_only: bool = False) -> Any:
+    return _run(RestrictedUnpickler(io.BytesIO(data), source=source, data_only=data_only), source)
 
 
-def restricted_load(path: str | os.PathLike) -> Any:
-    """Read a plain pickle file (no tensors) with the restricted rules."""
+def restricted_load(path: str | os.PathLike, *, data_only: bool = False) -> Any:
+    """Read a plain pickle file (no tensors) with the restricted rules, streamed from the file
+    (a pickle of large arrays is not held in memory twice). ``data_only``: see
+    :class:`RestrictedUnpickler`."""
     path = Path(path)
     try:
-        data = path.read_bytes()
+        f = open(path, "rb")
     except FileNotFoundError:
         raise FileNotFoundError(f"{path}: file not found") from None
-    return restricted_loads(data, source=str(path))
+    with f:
+        return _run(RestrictedUnpickler(f, source=str(path), data_only=data_only), str(path))
 
 
 def _run(unpickler: RestrictedUnpickler, source: str) -> Any:
