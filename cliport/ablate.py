@@ -396,16 +396,16 @@ def average_plot(table: Table, cells: list[dict], path: Path, key: str | None = 
     """Mean score over tasks vs demos, one line per method; seen and unseen tasks in separate
     panels when the table has both (the paper's average plot). A point is drawn only when every
     task of the panel that the row covers has a score."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
     key = key or table.split
     groups = {"seen": [t for t in table.tasks if "unseen" not in t],
               "unseen": [t for t in table.tasks if "unseen" in t]}
     groups = {k: v for k, v in groups.items() if v}
-    fig, axes = plt.subplots(1, len(groups), figsize=(5 * len(groups), 4), squeeze=False)
+    fig = Figure(figsize=(5 * len(groups), 4))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, len(groups), squeeze=False)
     for ax, (name, tasks) in zip(axes[0], groups.items()):
         for row in table.rows:
             xs, ys = [], []
@@ -432,7 +432,6 @@ def average_plot(table: Table, cells: list[dict], path: Path, key: str | None = 
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=120)
-    plt.close(fig)
     ckpt.atomic_write_bytes(path, buf.getvalue())
 
 

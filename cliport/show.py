@@ -25,13 +25,14 @@ __all__ = ["affordance_figure", "save_affordances", "rollout_frames", "save_vide
            "gallery_sheet", "save_gallery", "gallery_main", "top_view"]
 
 
-def _plt():
-    import matplotlib
+def _figure(**kwargs):
+    """A matplotlib Figure drawn by the Agg canvas: no backend selection, no pyplot state."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    fig = Figure(**kwargs)
+    FigureCanvasAgg(fig)
+    return fig
 
 
 def _normalise(h: np.ndarray) -> np.ndarray:
@@ -43,7 +44,6 @@ def _normalise(h: np.ndarray) -> np.ndarray:
 def affordance_figure(color: np.ndarray, action, instruction: str | None = None):
     """A matplotlib figure of the pick and place affordances of ``action`` (from
     ``policy.act(..., return_heatmaps=True)``) over ``color`` ([H, W, 3] uint8)."""
-    plt = _plt()
     if action.heatmaps is None:
         raise ValueError("the action carries no heatmaps; call policy.act(..., return_heatmaps=True)")
     pick = np.asarray(action.heatmaps["pick"])
@@ -55,7 +55,8 @@ def affordance_figure(color: np.ndarray, action, instruction: str | None = None)
         rot_text = f"rotation {best_rot}/{place.shape[0]} ({360.0 * best_rot / place.shape[0]:.0f} deg)"
     else:
         place_map, rot_text = place, ""
-    fig, axes = plt.subplots(1, 3, figsize=(9, 6.2))
+    fig = _figure(figsize=(9, 6.2))
+    axes = fig.subplots(1, 3)
     (u0, v0), (u1, v1) = action.pick, action.place
     axes[0].imshow(color)
     axes[0].set_title("observation")
@@ -78,10 +79,8 @@ def affordance_figure(color: np.ndarray, action, instruction: str | None = None)
 
 
 def _png_bytes(fig) -> bytes:
-    plt = _plt()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
     return buf.getvalue()
 
 
@@ -97,17 +96,15 @@ def save_affordances(policy, obs: dict, goal, out: str | Path, instruction: str 
 
 
 def _frame(color: np.ndarray, lines: list[str]) -> np.ndarray:
-    plt = _plt()
     h, w = color.shape[:2]
     scale = 2.0
-    fig = plt.figure(figsize=(w * scale / 100 + 2.4, h * scale / 100 + 0.9), dpi=100)
+    fig = _figure(figsize=(w * scale / 100 + 2.4, h * scale / 100 + 0.9), dpi=100)
     ax = fig.add_axes([0.0, 0.14, 1.0, 0.86])
     ax.imshow(color)
     ax.set_axis_off()
     fig.text(0.02, 0.02, "\n".join(lines), fontsize=8, family="monospace", va="bottom")
     fig.canvas.draw()
     frame = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
-    plt.close(fig)
     # Even sizes for video encoders.
     return frame[: frame.shape[0] // 2 * 2, : frame.shape[1] // 2 * 2]
 
