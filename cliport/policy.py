@@ -143,8 +143,14 @@ class PickPlacePolicy(nn.Module):
             return goal
         return _as_image_batch(goal, device)
 
-    def loss(self, batch: dict) -> dict[str, torch.Tensor]:
-        """Cross-entropy losses of the pick and place heads for a training batch."""
+    def forward(self, batch: dict) -> dict[str, torch.Tensor]:
+        """The training computation: cross-entropy losses of the pick and place heads for a batch.
+
+        ``batch`` holds ``image`` [B,6,H,W], ``goal`` (instructions, goal images or absent),
+        ``pick``/``place`` pixels [B,2] and ``pick_theta``/``place_theta`` [B] in radians. Returns
+        ``{"pick", "place", "total"}``. Being ``forward``, it runs under
+        ``DistributedDataParallel``, ``torch.compile`` and module hooks like any other module.
+        """
         device = self.device
         image = batch["image"].to(device, non_blocking=True)
         goal = self._goal(batch.get("goal"), image.shape[0], device)
@@ -155,6 +161,10 @@ class PickPlacePolicy(nn.Module):
         pick_loss = self.pick.loss(image, goal, pick, pick_theta)
         place_loss = self.place.loss(image, goal, place, place_theta, pivot=pick)
         return {"pick": pick_loss, "place": place_loss, "total": pick_loss + place_loss}
+
+    def loss(self, batch: dict) -> dict[str, torch.Tensor]:
+        """``self(batch)``: the losses of a training batch (see ``forward``)."""
+        return self(batch)
 
     # -- inference -------------------------------------------------------------------------------
     @torch.no_grad()

@@ -98,29 +98,6 @@ def _init_distributed(device: str | None) -> _Dist:
     return _Dist(rank=rank, world=dist.get_world_size(), local_rank=local_rank, initialized_here=here)
 
 
-def _allreduce_grads(params: list[torch.nn.Parameter], world: int) -> None:
-    """Average gradients over ranks in one flat buffer (what DDP's reducer does).
-
-    ``Policy.loss`` is not ``forward``, so the DDP wrapper's hooks would not be prepared; the
-    explicit all-reduce gives the same result. Parameters without a gradient count as zero.
-    """
-    import torch.distributed as dist
-
-    grads = []
-    for p in params:
-        if p.grad is None:
-            p.grad = torch.zeros_like(p)
-        grads.append(p.grad)
-    flat = torch.cat([g.reshape(-1).float() for g in grads])
-    dist.all_reduce(flat)
-    flat /= world
-    offset = 0
-    for g in grads:
-        n = g.numel()
-        g.copy_(flat[offset:offset + n].view_as(g))
-        offset += n
-
-
 def _allreduce_mean(values: torch.Tensor, world: int) -> torch.Tensor:
     import torch.distributed as dist
 
@@ -417,6 +394,14 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
         policy.to(memory_format=torch.channels_last)
     policy.train()
     params = list(policy.trainable_parameters())
+    model = policy
+    if dist_info.enabled:
+        from torch.nn.parallel import DistributedDataParallel
+
+        # Gradients are averaged over ranks by DDP's reducer (the policy's forward is its loss).
+        # Frozen encoders hold no trainable parameter, and every trainable one gets a gradient
+        # in each step, so the default static reduction applies.
+        model = DistributedDataParallel(policy, device_ids=[dev.index] if dev.type == "cuda" else None)
     if memory_check and dev.type == "cpu":
         check_memory(params)
     # The original keeps one Adam for the attention (pick) parameters and one for the transport
@@ -462,15 +447,13 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
     try:
         for step, batch in batches.iterate(resume_step + 1, last_step):
             with _autocast(amp, dev):
-                losses = policy.loss(batch)
+                losses = model(batch)
             total = losses["total"]
             if not torch.isfinite(total.detach()):
                 raise FloatingPointError(f"step {step}: the loss is {total.item()} (pick "
                                          f"{losses['pick'].item()}, place {losses['place'].item()})")
             optimizer.zero_grad(set_to_none=True)
             scaler.scale(total.float()).backward()
-            if dist_info.enabled:
-                _allreduce_grads(params, dist_info.world)
             scaler.step(optimizer)
             scaler.update()
             values = torch.stack([losses["pick"].detach().float(), losses["place"].detach().float(),
