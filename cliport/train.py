@@ -29,9 +29,10 @@ import torch
 from cliport import checkpoint as ckpt
 
 # torch.optim imports torch._dynamo (and with it triton) on the first optimizer. Importing triton
-# after PyBullet's EGL renderer plugin is loaded crashes the process (seen with torch 2.14), which
-# happens when demos are generated or episodes played before training in one process (ablate,
-# quickstart, tests). Importing it here, before any simulator, avoids that.
+# after PyBullet's EGL renderer plugin is loaded crashes the process (a segfault in `import triton`,
+# still so with torch 2.14.1 / triton 3.8.0 / pybullet 3.2.7), which happens when demos are
+# generated or episodes played before training in one process (ablate, quickstart, tests).
+# Importing it here, before any simulator, avoids that.
 try:
     import torch._dynamo  # noqa: F401
 except Exception:  # pragma: no cover - builds without dynamo
