@@ -9,10 +9,8 @@ Public API::
 """
 from __future__ import annotations
 
-import importlib
-from typing import Any, Mapping
-
-from cliport.io import load, save
+from cliport._version import __version__
+from cliport.build import create_policy, list_components, validate
 from cliport.registry import (
     DERIVED,
     FCNS,
@@ -27,9 +25,8 @@ from cliport.registry import (
     SpecError,
     registries,
 )
+from cliport.saving import load, save
 from cliport.specs import apply_overrides, dump_spec, list_presets, load_spec
-
-__version__ = "0.1.0"
 
 __all__ = [
     "load_spec", "validate", "create_policy", "save", "load", "list_presets", "list_components",
@@ -37,38 +34,6 @@ __all__ = [
     "VISION_ENCODERS", "TEXT_ENCODERS", "STREAMS", "FCNS", "FUSIONS", "HEADS", "POLICIES",
     "save_pretrained", "from_pretrained", "push_to_hub",
 ]
-
-_COMPONENT_MODULES = ("cliport.encoders", "cliport.fusion", "cliport.streams", "cliport.heads", "cliport.policy")
-
-
-def _register_builtins() -> None:
-    """Import the modules that register the built-in components (once)."""
-    for name in _COMPONENT_MODULES:
-        importlib.import_module(name)
-
-
-def validate(spec: Mapping[str, Any] | str) -> dict:
-    """Validate a whole policy spec before any weight is allocated; returns it with defaults filled."""
-    _register_builtins()
-    if not isinstance(spec, Mapping):
-        spec = load_spec(spec)
-    return POLICIES.validate(dict(spec), "")
-
-
-def create_policy(spec: Mapping[str, Any] | str, overrides=None):
-    """Build a policy from a preset name, a spec file or a spec mapping (validated first)."""
-    if not isinstance(spec, Mapping):
-        spec = load_spec(spec, overrides)
-    elif overrides:
-        spec = apply_overrides(dict(spec), overrides)
-    resolved = validate(spec)
-    return POLICIES.build(resolved)
-
-
-def list_components() -> dict[str, list[str]]:
-    """Registered component names per role."""
-    _register_builtins()
-    return {role: reg.names() for role, reg in registries().items()}
 
 
 def save_pretrained(policy, directory, **card):

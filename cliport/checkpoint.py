@@ -257,8 +257,8 @@ def save_checkpoint(run_dir: str | os.PathLike, step: int, policy, optimizer: to
     """
     if keep_optimizer not in ("last", "all"):
         raise ValueError(f"keep_optimizer: expected 'last' or 'all', got {keep_optimizer!r}")
-    import cliport  # the policy library: cliport.save(policy, folder)
     from cliport.io import atomic_save_tensors
+    from cliport.saving import save
 
     ckdir = Path(run_dir) / kind
     ckdir.mkdir(parents=True, exist_ok=True)
@@ -267,7 +267,7 @@ def save_checkpoint(run_dir: str | os.PathLike, step: int, policy, optimizer: to
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir()
-    cliport.save(policy, tmp)
+    save(policy, tmp)
     tensors, meta = optimizer_to_files(optimizer)
     atomic_save_tensors(tmp / "optimizer.safetensors", tensors)  # streamed, with open()'s file mode
     (tmp / "optimizer.json").write_text(json.dumps(meta, indent=1))

@@ -22,7 +22,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from cliport.io import SPEC_FILE, WEIGHTS_FILE, atomic_write_json, atomic_write_text, read_json
+from cliport.io import atomic_write_json, atomic_write_text, read_json
+from cliport.saving import SPEC_FILE, WEIGHTS_FILE, save
 
 __all__ = ["save_pretrained", "from_pretrained", "push_to_hub", "model_card", "PRETRAINED_FILE", "CARD_FILE"]
 
@@ -126,8 +127,6 @@ def save_pretrained(policy, directory: str | os.PathLike, *, preset: str | None 
                     source: str | None = None) -> Path:
     """Save ``policy`` (a module or a saved policy/checkpoint folder) as a pretrained folder
     with its model card; local files its spec names are copied in. Returns the folder."""
-    import cliport
-
     directory = Path(directory)
     run_dir = step = None
     if isinstance(policy, (str, os.PathLike)):
@@ -145,7 +144,7 @@ def save_pretrained(policy, directory: str | os.PathLike, *, preset: str | None 
                 shutil.copyfile(src / PRETRAINED_FILE, directory / PRETRAINED_FILE)
         spec = read_json(directory / SPEC_FILE)["spec"]
     else:
-        cliport.save(policy, directory)
+        save(policy, directory)
         spec = policy.spec
     local = dict(read_json(directory / PRETRAINED_FILE).get("local_files", {})) if (
         directory / PRETRAINED_FILE).is_file() else {}
@@ -209,7 +208,7 @@ def from_pretrained(name_or_path: str | os.PathLike, *, device: str = "cpu", rev
                     cache_dir: str | None = None, token: str | bool | None = None,
                     local_files_only: bool | None = None, overrides=None):
     """Load a policy from a local folder (pretrained, checkpoint or run folder) or a Hub repo id."""
-    from cliport.io import load
+    from cliport.saving import load
 
     path = Path(name_or_path)
     if path.exists():

@@ -6,7 +6,7 @@ import stat
 
 import pytest
 
-from cliport import io
+from cliport import io, saving
 
 
 def test_atomic_write_has_the_mode_of_a_plain_write_and_leaves_no_temp_file(tmp_path):
@@ -38,21 +38,21 @@ def test_weights_are_checked_against_the_recorded_checksum(tmp_path):
     (cliport.save) or from a training checkpoint's manifest.json (older spec files)."""
     folder = tmp_path / "model"
     folder.mkdir()
-    weights = folder / io.WEIGHTS_FILE
+    weights = folder / saving.WEIGHTS_FILE
     weights.write_bytes(bytes(range(256)) * 64)
-    record = {"file": io.WEIGHTS_FILE, "size": weights.stat().st_size, "sha256": io.file_sha256(weights)}
-    io.check_weights_file(folder, {"spec": {}, "weights": record})
+    record = {"file": saving.WEIGHTS_FILE, "size": weights.stat().st_size, "sha256": io.file_sha256(weights)}
+    saving.check_weights_file(folder, {"spec": {}, "weights": record})
     raw = bytearray(weights.read_bytes())
     raw[len(raw) // 2] ^= 0x01
     weights.write_bytes(bytes(raw))
     with pytest.raises(ValueError, match=r"model/weights.safetensors: damaged weights file \(SHA-256 .* spec.json\)"):
-        io.check_weights_file(folder, {"spec": {}, "weights": record})
-    io.atomic_write_json(folder / "manifest.json", {"files": {io.WEIGHTS_FILE: record}})
+        saving.check_weights_file(folder, {"spec": {}, "weights": record})
+    io.atomic_write_json(folder / "manifest.json", {"files": {saving.WEIGHTS_FILE: record}})
     with pytest.raises(ValueError, match=r"SHA-256 does not match the one in manifest.json"):
-        io.check_weights_file(folder, {"spec": {}})
+        saving.check_weights_file(folder, {"spec": {}})
     weights.write_bytes(bytes(raw[:-3]))
     with pytest.raises(ValueError, match=r"size 16381 bytes, manifest.json says 16384"):
-        io.check_weights_file(folder, {"spec": {}})
+        saving.check_weights_file(folder, {"spec": {}})
 
 
 @pytest.mark.slow
@@ -61,13 +61,13 @@ def test_load_refuses_a_flipped_bit(tmp_path):
 
     policy = cliport.create_policy("transporter", ["place.n_rotations=4"])
     folder = cliport.save(policy, tmp_path / "model")
-    meta = io.read_json(folder / io.SPEC_FILE)
-    assert meta["weights"] == {"file": io.WEIGHTS_FILE, "size": (folder / io.WEIGHTS_FILE).stat().st_size,
-                               "sha256": io.file_sha256(folder / io.WEIGHTS_FILE)}
+    meta = io.read_json(folder / saving.SPEC_FILE)
+    assert meta["weights"] == {"file": saving.WEIGHTS_FILE, "size": (folder / saving.WEIGHTS_FILE).stat().st_size,
+                               "sha256": io.file_sha256(folder / saving.WEIGHTS_FILE)}
     cliport.load(folder)
-    raw = bytearray((folder / io.WEIGHTS_FILE).read_bytes())
+    raw = bytearray((folder / saving.WEIGHTS_FILE).read_bytes())
     raw[len(raw) - 1000] ^= 0x10  # inside a tensor: safetensors itself would not notice
-    (folder / io.WEIGHTS_FILE).write_bytes(bytes(raw))
+    (folder / saving.WEIGHTS_FILE).write_bytes(bytes(raw))
     with pytest.raises(ValueError, match="weights.safetensors: damaged weights file"):
         cliport.load(folder)
 
@@ -98,3 +98,44 @@ def test_saved_tensors_get_the_mode_of_a_plain_write(tmp_path):
     assert record == {"size": target.stat().st_size, "sha256": io.file_sha256(target)}
     assert torch.equal(load_file(str(target))["a"], torch.arange(6.0))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["plain.txt", "t.safetensors"]
+
+
+def test_the_modules_under_the_package_root_never_import_it_back():
+    """``cliport/__init__.py`` re-exports its API from submodules; none of the modules it imports
+    (transitively, function-level imports included) may reach back up for the package root."""
+    import ast
+    from pathlib import Path
+
+    root = Path(io.__file__).resolve().parent
+    submodules = {p.stem for p in root.glob("*.py")} | {p.name for p in root.iterdir() if (p / "__init__.py").is_file()}
+
+    def cliport_imports(path):
+        found = []
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                found += [(a.name, None) for a in node.names if a.name.split(".")[0] == "cliport"]
+            elif isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] == "cliport":
+                found += [(node.module, a.name) for a in node.names]
+        return found
+
+    def module_file(name):
+        parts = name.split(".")[1:]
+        path = root.joinpath(*parts)
+        return path / "__init__.py" if path.is_dir() else path.with_suffix(".py")
+
+    todo = [m for m, _ in cliport_imports(root / "__init__.py") if m != "cliport"]
+    seen, back = set(), []
+    while todo:
+        name = todo.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        for module, attr in cliport_imports(module_file(name)):
+            if module == "cliport" and (attr is None or attr not in submodules):
+                back.append(f"{name} imports cliport{'' if attr is None else '.' + attr}")
+            elif module != "cliport":
+                todo.append(module)
+            elif attr in submodules:
+                todo.append(f"cliport.{attr}")
+    assert {"cliport.build", "cliport.saving", "cliport.io", "cliport.registry", "cliport.specs"} <= seen
+    assert back == []

@@ -1,0 +1,44 @@
+"""Building policies from specs: validation of the whole tree, then construction.
+
+Importing the built-in component modules registers them; ``validate`` and ``create_policy``
+do that first, so the registries are complete whatever was imported before.
+"""
+from __future__ import annotations
+
+import importlib
+from typing import Any, Mapping
+
+from cliport.registry import POLICIES, registries
+from cliport.specs import apply_overrides, load_spec
+
+_COMPONENT_MODULES = ("cliport.encoders", "cliport.fusion", "cliport.streams", "cliport.heads", "cliport.policy")
+
+
+def _register_builtins() -> None:
+    """Import the modules that register the built-in components (once)."""
+    for name in _COMPONENT_MODULES:
+        importlib.import_module(name)
+
+
+def validate(spec: Mapping[str, Any] | str) -> dict:
+    """Validate a whole policy spec before any weight is allocated; returns it with defaults filled."""
+    _register_builtins()
+    if not isinstance(spec, Mapping):
+        spec = load_spec(spec)
+    return POLICIES.validate(dict(spec), "")
+
+
+def create_policy(spec: Mapping[str, Any] | str, overrides=None):
+    """Build a policy from a preset name, a spec file or a spec mapping (validated first)."""
+    if not isinstance(spec, Mapping):
+        spec = load_spec(spec, overrides)
+    elif overrides:
+        spec = apply_overrides(dict(spec), overrides)
+    resolved = validate(spec)
+    return POLICIES.build(resolved)
+
+
+def list_components() -> dict[str, list[str]]:
+    """Registered component names per role."""
+    _register_builtins()
+    return {role: reg.names() for role, reg in registries().items()}
