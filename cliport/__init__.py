@@ -32,7 +32,7 @@ __all__ = [
     "load_spec", "validate", "create_policy", "save", "load", "list_presets", "list_components",
     "apply_overrides", "dump_spec", "SpecError", "Registry", "Child", "DERIVED", "registries",
     "VISION_ENCODERS", "TEXT_ENCODERS", "STREAMS", "FCNS", "FUSIONS", "HEADS", "POLICIES",
-    "save_pretrained", "from_pretrained", "push_to_hub",
+    "save_pretrained", "from_pretrained", "push_to_hub", "__version__",
 ]
 
 

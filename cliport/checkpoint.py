@@ -62,23 +62,13 @@ class CheckpointError(RuntimeError):
 
 # ----------------------------------------------------------------------------- atomic files
 
-from cliport.io import atomic_write_bytes, fsync_dir as _fsync_dir  # noqa: E402  (shared helpers)
-
-
-def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=False) + "\n").encode())
+from cliport.io import atomic_write_bytes, atomic_write_json, fsync_dir as _fsync_dir  # noqa: E402, F401  (shared helpers)
+from cliport.io import read_json as _read_json  # noqa: E402
 
 
 def read_json(path: str | os.PathLike) -> Any:
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise CheckpointError(f"{path}: file not found") from None
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError as e:
-        raise CheckpointError(f"{path}: not valid JSON ({e})") from None
+    """``cliport.io.read_json`` raising ``CheckpointError`` (naming the file) when it is missing or invalid."""
+    return _read_json(path, error=CheckpointError)
 
 
 def _sha256(path: Path) -> str:

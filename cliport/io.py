@@ -68,18 +68,22 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
-def atomic_write_json(path: str | os.PathLike, data: Any) -> None:
-    atomic_write_text(path, json.dumps(data, indent=2, sort_keys=False) + "\n")
+def atomic_write_json(path: str | os.PathLike, data: Any, *, indent: int = 2) -> None:
+    """Write ``data`` as JSON (``indent`` spaces, a final newline) atomically."""
+    atomic_write_text(path, json.dumps(data, indent=indent, sort_keys=False) + "\n")
 
 
-def read_json(path: str | os.PathLike) -> Any:
+def read_json(path: str | os.PathLike, *, error: type[Exception] | None = None) -> Any:
+    """Parse a JSON file. A missing file raises ``FileNotFoundError`` and invalid JSON
+    ``ValueError``, each naming the file; with ``error`` both raise that type instead (for
+    example ``CheckpointError``)."""
     path = Path(path)
     try:
         return json.loads(path.read_text())
     except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: file not found") from None
+        raise (error or FileNotFoundError)(f"{path}: file not found") from None
     except json.JSONDecodeError as err:
-        raise ValueError(f"{path}: not valid JSON ({err})") from None
+        raise (error or ValueError)(f"{path}: not valid JSON ({err})") from None
 
 
 def atomic_save_tensors(path: str | os.PathLike, tensors: "dict[str, torch.Tensor]",

@@ -46,6 +46,7 @@ import numpy as np
 
 from cliport.geometry import IMAGE_SHAPE, xyz_to_pix
 from cliport.io import atomic_write_bytes  # re-exported: the data package's writes use it
+from cliport.io import atomic_write_json as _atomic_write_json
 
 __all__ = [
     "EPISODE_FORMAT",
@@ -140,7 +141,8 @@ def to_json(value: Any, where: str = "value") -> Any:
 
 
 def atomic_write_json(path: str | os.PathLike, data: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(data, indent=1, sort_keys=False) + "\n").encode("utf-8"))
+    """The data package's JSON files (manifests, failure logs) keep their one-space indent."""
+    _atomic_write_json(path, data, indent=1)
 
 
 # --------------------------------------------------------------------------------------------
