@@ -6,6 +6,7 @@ import sys
 
 KINDS = {
     "original-checkpoint": ("cliport.convert.checkpoint:main", "a released CLIPort .ckpt -> a run folder"),
+    "original-dataset": ("cliport.convert.dataset:main", "an original CLIPort dataset folder (or data root) -> dataset folders"),
 }
 
 
