@@ -9,8 +9,8 @@ push) given as world poses.
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import math
-import pkgutil
 from typing import Any
 
 import gymnasium as gym
@@ -154,10 +154,10 @@ class CliportEnv(gym.Env):
     def _load_renderer(self, choice: str):
         if choice in ("auto", "egl"):
             plugin = None
-            loader = pkgutil.get_loader("eglRenderer")
-            if loader is not None:
+            spec = importlib.util.find_spec("eglRenderer")
+            if spec is not None and spec.origin:
                 with _quiet_stdout():
-                    plugin = self.client.loadPlugin(loader.get_filename(), "_eglRendererPlugin")
+                    plugin = self.client.loadPlugin(spec.origin, "_eglRendererPlugin")
                     if plugin is not None and plugin >= 0:  # the first two renders print the GL vendor
                         for _ in range(2):
                             self.client.getCameraImage(1, 1, renderer=pybullet.ER_BULLET_HARDWARE_OPENGL)
