@@ -27,7 +27,6 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 __all__ = [
@@ -330,17 +329,3 @@ def load_training_state(folder: str | os.PathLike) -> dict:
         raise CheckpointError(f"{folder / 'optimizer.safetensors'}: cannot read ({e})") from None
     return {"state": state, "optimizer": optimizer_from_files(meta, tensors, str(folder / "optimizer.json")),
             "folder": folder}
-
-
-def numpy_state_to_json(gen: np.random.Generator) -> dict:
-    return gen.bit_generator.state
-
-
-def numpy_generator_from_json(state: dict, where: str) -> np.random.Generator:
-    try:
-        name = state["bit_generator"]
-        bitgen = getattr(np.random, name)()
-        bitgen.state = state
-    except (KeyError, TypeError, AttributeError, ValueError) as e:
-        raise CheckpointError(f"{where}: malformed numpy generator state ({e!r})") from None
-    return np.random.Generator(bitgen)

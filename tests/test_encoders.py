@@ -357,14 +357,15 @@ def test_to_moves_the_shared_model():
     assert b.shared is cpu_model and not cpu_model.conv1.weight.is_meta  # the other holder is untouched
     b.to("meta")
     assert b.shared is a.shared  # still one copy per device
-    b.to("cpu")
+    b.to_empty(device="cpu")  # leaving the meta device takes to_empty, as for any module
     assert b.shared.conv1.weight.device == torch.device("cpu")
-    a.to("cpu")
+    a.to_empty(device="cpu")
     assert a.shared is b.shared and not a.shared.training
     a.half()
     assert a.shared.conv1.weight.dtype == torch.float16 and b.shared.conv1.weight.dtype == torch.float32
+    b.double()  # the move itself succeeds; the first use names what is wrong
     with pytest.raises(TypeError, match="float32, float16 and bfloat16"):
-        b.double()
+        b.shared
     if torch.cuda.is_available():  # pragma: no cover - only on machines with a GPU
         b.cuda()
         assert b.shared.conv1.weight.is_cuda

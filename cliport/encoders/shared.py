@@ -6,12 +6,12 @@ device)``, so that every stream naming the same encoder (pick, place key, place 
 vision and text towers) uses one object. Because the backbone is not an ``nn.Module``
 attribute it is absent from ``parameters()``, ``state_dict()`` and hence from the optimizer and
 from checkpoints; ``.train()`` never reaches it, so it stays in eval mode (BatchNorm statistics
-never drift). :class:`FrozenHolder` overrides ``_apply`` so ``.to(device)``, ``.cuda()``,
-``.half()`` and friends still move it: the holder swaps to the shared copy for the new device and
-dtype, creating it once if nobody else has.
+never drift). :class:`FrozenHolder` keeps an empty non-persistent buffer that ``.to(device)``,
+``.cuda()``, ``.half()`` and friends move like any other: on its next use the holder swaps to
+the shared copy for that device and dtype, creating it once if nobody else has.
 
-Shared copies are held weakly: when the last encoder holding one is moved elsewhere or dropped,
-the copy is freed.
+Shared copies are held weakly: when the last encoder holding one has moved elsewhere (and been
+used there) or is dropped, the copy is freed.
 """
 from __future__ import annotations
 
@@ -297,17 +297,31 @@ class FrozenHolder(nn.Module):
     """Base class for encoders that may hold a shared frozen model (``self.frozen``).
 
     Subclasses call :meth:`_hold` with a :class:`SharedModel`; :attr:`shared` returns it (in eval
-    mode). Moving the module (``to``, ``cuda``, ``cpu``, ``half``, ``float``, ``bfloat16``)
-    swaps in the shared copy for the new device and dtype.
+    mode). Moving the module (``to``, ``cuda``, ``cpu``, ``half``, ``float``, ``bfloat16``,
+    ``to_empty``) moves an empty, non-persistent buffer with it, the anchor: the next use of
+    :attr:`shared_entry` swaps in the shared copy for the anchor's device and dtype. The anchor
+    is not in ``state_dict`` and is no parameter, so checkpoints and optimizers never see it.
     """
+
+    _ANCHOR = "_shared_anchor"
 
     def _hold(self, entry: SharedModel | None) -> None:
         # Stored in __dict__ directly: a SharedModel is not a Module, so nn.Module never sees it.
         self.__dict__["_shared_entry"] = entry
+        if entry is None:
+            self._buffers.pop(self._ANCHOR, None)
+        else:
+            self.register_buffer(self._ANCHOR, torch.empty(0, dtype=entry.dtype, device=entry.device),
+                                 persistent=False)
 
     @property
     def shared_entry(self) -> SharedModel | None:
-        return self.__dict__.get("_shared_entry")
+        entry = self.__dict__.get("_shared_entry")
+        anchor = self._buffers.get(self._ANCHOR)
+        if entry is not None and anchor is not None and (anchor.device != entry.device or anchor.dtype != entry.dtype):
+            entry = entry.moved(anchor.device, anchor.dtype)
+            self.__dict__["_shared_entry"] = entry
+        return entry
 
     @property
     def shared(self) -> nn.Module:
@@ -315,17 +329,6 @@ class FrozenHolder(nn.Module):
         if entry is None:
             raise AttributeError(f"{type(self).__name__} is not frozen; it holds no shared model")
         return entry.ensure_eval()
-
-    def _apply(self, fn, recurse: bool = True):
-        entry = self.shared_entry
-        if entry is not None:
-            try:
-                probe = fn(torch.empty(0, dtype=entry.dtype, device=entry.device))
-            except NotImplementedError:  # leaving the meta device: no data to copy, probe from the CPU
-                probe = fn(torch.empty(0, dtype=entry.dtype))
-            if isinstance(probe, torch.Tensor) and (probe.device != entry.device or probe.dtype != entry.dtype):
-                self._hold(entry.moved(probe.device, probe.dtype))
-        return super()._apply(fn, recurse)
 
 
 def spec_option_path(option: str) -> str:
@@ -335,16 +338,6 @@ def spec_option_path(option: str) -> str:
     var = getattr(registry, "_build_path", None)
     path = var.get() if var is not None else ""
     return f"{path}.{option}" if path else option
-
-
-def local_file(weights: str) -> str | None:
-    """``weights`` as a local path if it names an existing file or folder, else None."""
-    return weights if os.path.exists(weights) else None
-
-
-def looks_like_path(weights: str) -> bool:
-    return os.sep in weights or "/" in weights or weights.startswith(".") or weights.startswith("~") or \
-        weights.lower().endswith((".safetensors", ".pt", ".pth", ".bin", ".txt"))
 
 
 def cached_rows(cache: LRUCache, texts: list[str], encode_batch: Callable[[list[str]], list[tuple]],
