@@ -20,7 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "ablate": ("cliport.ablate:main", "run a table of experiments end to end"),
     "show": ("cliport.show:main", "draw affordance heatmaps or an episode video"),
     "quickstart": ("cliport.quickstart:main", "demos -> train -> eval -> table on CPU in minutes"),
-    "convert": ("cliport.convert.cli:main", "convert a released CLIPort checkpoint into a run folder"),
+    "convert": ("cliport.convert.cli:main", "convert a released CLIPort checkpoint or an original-code dataset"),
 }
 
 # name -> "module:function" returning the command's argparse parser, from a module that does not

@@ -16,11 +16,19 @@ from cliport.convert.unpickle import (
 __all__ = [
     "DamagedFileError", "LazyTensor", "Placeholder", "UnsafePickleError",
     "read_torch_checkpoint", "restricted_load", "restricted_loads", "convert_checkpoint",
+    "convert_original_dataset",
 ]
 
 
 def convert_checkpoint(*args, **kwargs):
     """See :func:`cliport.convert.checkpoint.convert_checkpoint`."""
     from cliport.convert.checkpoint import convert_checkpoint as run
+
+    return run(*args, **kwargs)
+
+
+def convert_original_dataset(*args, **kwargs):
+    """See :func:`cliport.convert.dataset.convert_original_dataset`."""
+    from cliport.convert.dataset import convert_original_dataset as run
 
     return run(*args, **kwargs)
