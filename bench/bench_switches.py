@@ -33,7 +33,7 @@ def observations(task: str, episodes: int, seed0: int):
     try:
         for seed in range(seed0, seed0 + episodes):
             obs, info = env.reset(seed=seed)
-            yield torch.from_numpy(policy_input(obs)).permute(2, 0, 1)[None].contiguous(), info["lang_goal"]
+            yield torch.from_numpy(policy_input(obs))[None], info["lang_goal"]
     finally:
         env.close()
 

@@ -92,7 +92,7 @@ def dataset_renderer(data_dir: str | os.PathLike, task: str, split: str) -> str:
 
 def goal_image(data_dir: str | os.PathLike, task: str, split: str, seed: int) -> np.ndarray:
     """The goal observation for image-goal policies: the stored demo's final step (as the
-    original), as the ``[320, 160, 6]`` policy input."""
+    original), as the ``[6, 320, 160]`` policy input."""
     from cliport import data, envs
 
     episode = data.read_episode_by_seed(data_dir, task, split, seed)

@@ -70,3 +70,23 @@ def rotation_index(theta: float, n_rotations: int) -> int:
 def rotation_angle(index: int, n_rotations: int) -> float:
     """Angle in radians of rotation bin ``index``."""
     return index * 2.0 * math.pi / n_rotations
+
+
+def policy_image(color, height) -> np.ndarray:
+    """The policy input ``[6, 320, 160]`` float32, channels first (the layout from the dataset
+    to the network): RGB 0-255, then the height in metres three times (paper C.2).
+
+    ``color`` is ``[320, 160, 3]`` (any numeric type), ``height`` ``[320, 160]`` in metres. The
+    one builder of this image: the simulator's observations, stored episodes, training samples
+    and ``Policy.act`` all come through here.
+    """
+    color = np.asarray(color)
+    height = np.asarray(height, dtype=np.float32)
+    if color.shape != (*IMAGE_SHAPE, 3) or height.shape != IMAGE_SHAPE:
+        raise ValueError(f"observation shapes must be color {(*IMAGE_SHAPE, 3)} and height {IMAGE_SHAPE}, "
+                         f"got {color.shape} and {height.shape}")
+    out = np.empty((6, *IMAGE_SHAPE), dtype=np.float32)
+    out[:3] = color.transpose(2, 0, 1)
+    out[3:] = height[None]
+    return out
+

@@ -53,22 +53,20 @@ def _find_types(node: Any, path: str = "") -> list[tuple[str, str, dict]]:
 
 
 def _as_image_batch(observation, device) -> torch.Tensor:
-    """Env observation dict, [H,W,6] array, or [6,H,W]/[B,6,H,W] tensor -> [B,6,H,W] float."""
+    """Env observation dict, or a [6,H,W]/[B,6,H,W] array or tensor (the policy image,
+    :func:`cliport.geometry.policy_image`) -> [B,6,H,W] float. Channels-last arrays
+    ([H,W,6], the original code's layout) are accepted too."""
     if isinstance(observation, dict):
-        color = np.asarray(observation["color"], dtype=np.float32)
-        height = np.asarray(observation["height"], dtype=np.float32)
-        observation = np.concatenate([color, np.repeat(height[..., None], 3, axis=-1)], axis=-1)
+        observation = geometry.policy_image(observation["color"], observation["height"])
     if isinstance(observation, np.ndarray):
-        if observation.ndim == 3 and observation.shape[-1] == 6:
-            observation = observation.transpose(2, 0, 1)
-        elif observation.ndim == 4 and observation.shape[-1] == 6:
-            observation = observation.transpose(0, 3, 1, 2)
+        if observation.ndim in (3, 4) and observation.shape[-1] == 6 and observation.shape[-3] != 6:
+            observation = np.moveaxis(observation, -1, -3)
         observation = torch.from_numpy(np.ascontiguousarray(observation, dtype=np.float32))
     image = observation.to(device=device, dtype=torch.float32)
     if image.dim() == 3:
         image = image.unsqueeze(0)
     if image.dim() != 4 or image.shape[1] != 6:
-        raise ValueError(f"expected an observation of shape [B, 6, H, W] or [H, W, 6], got {tuple(image.shape)}")
+        raise ValueError(f"expected an observation of shape [B, 6, H, W] or [6, H, W], got {tuple(image.shape)}")
     return image
 
 
@@ -171,7 +169,8 @@ class PickPlacePolicy(nn.Module):
     def act(self, observation, goal=None, *, return_heatmaps: bool = False) -> Action | list[Action]:
         """Predict pick and place for one observation (returns an Action) or a batch (a list).
 
-        ``observation`` is the env's observation dict, a [320,160,6] array or a [B,6,H,W] tensor;
+        ``observation`` is the env's observation dict, a [6,320,160] or [B,6,320,160] array or
+        tensor (``cliport.envs.policy_input``), or a channels-last [320,160,6] array;
         ``goal`` is an instruction (or a list of B), a goal observation, or None.
         """
         single = not (torch.is_tensor(observation) and observation.dim() == 4) and not (

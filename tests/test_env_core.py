@@ -170,9 +170,9 @@ def test_block_appears_at_expected_pixels(block_env):
     assert act["pick"][2] == pytest.approx(0.04, abs=0.002)
     assert act["pick"][3] == pytest.approx(-0.3) and act["place"][3] == pytest.approx(0.2)
     x = policy_input(obs)
-    assert x.shape == (320, 160, 6) and x.dtype == np.float32
-    assert np.array_equal(x[..., 3], obs["height"]) and np.array_equal(x[..., 5], obs["height"])
-    assert np.array_equal(x[..., :3], obs["color"].astype(np.float32))
+    assert x.shape == (6, 320, 160) and x.dtype == np.float32
+    assert np.array_equal(x[3], obs["height"]) and np.array_equal(x[5], obs["height"])
+    assert np.array_equal(x[:3], obs["color"].astype(np.float32).transpose(2, 0, 1))
 
 
 def test_oracle_moves_a_block(block_env):

@@ -27,7 +27,7 @@ from cliport.data.augment import AugmentConfig, sample_transform, warp_array
 from cliport.data.cache import EpisodeCache
 from cliport.data.episode import Episode, EpisodeError, read_episode
 from cliport.data.manifest import load_manifest
-from cliport.geometry import IMAGE_SHAPE
+from cliport.geometry import IMAGE_SHAPE, policy_image
 
 __all__ = ["DemoDataset", "collate_batch", "make_loader", "sample_from_episode", "DEFAULT_CACHE_BYTES", "TASK_COMPLETED"]
 
@@ -37,11 +37,8 @@ GOALS = ("language", "image", "none")
 
 
 def _image_array(ep: Episode, t: int) -> np.ndarray:
-    """[6, H, W] float32 (numpy: single-threaded next to a training process)."""
-    out = np.empty((6, *IMAGE_SHAPE), dtype=np.float32)
-    out[:3] = ep.color[t].transpose(2, 0, 1)
-    out[3:] = ep.height_m(t)[None]
-    return out
+    """[6, H, W] float32 of step t (numpy: single-threaded next to a training process)."""
+    return policy_image(ep.color[t], ep.height_m(t))
 
 
 def _clamp_pixel(p) -> tuple[int, int]:

@@ -44,7 +44,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from cliport.geometry import IMAGE_SHAPE, xyz_to_pix
+from cliport.geometry import IMAGE_SHAPE, policy_image, xyz_to_pix
 from cliport.io import atomic_write_bytes  # re-exported: the data package's writes use it
 from cliport.io import atomic_write_json as _atomic_write_json
 
@@ -221,9 +221,8 @@ class Episode:
         return {"color": self.color[t], "height": self.height_m(t)}
 
     def image(self, t: int) -> np.ndarray:
-        """The policy input ``[320, 160, 6]`` float32 of step t: color 0-255, height x3 (metres)."""
-        h = self.height_m(t)[..., None]
-        return np.concatenate([self.color[t].astype(np.float32), h, h, h], axis=-1)
+        """The policy input ``[6, 320, 160]`` float32 of step t (:func:`cliport.geometry.policy_image`)."""
+        return policy_image(self.color[t], self.height_m(t))
 
     @property
     def nbytes(self) -> int:

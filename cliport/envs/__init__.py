@@ -2,11 +2,13 @@
 
 ``make(task_id, mode="train", **options)`` builds a gymnasium environment (see
 ``CliportEnv``); ``list_tasks()`` lists the task ids; ``policy_input(obs)`` turns an
-observation into the [320, 160, 6] float32 array the policies take.
+observation into the [6, 320, 160] float32 array the policies take.
 """
 from __future__ import annotations
 
 import numpy as np
+
+from cliport import geometry
 
 from . import assets
 from .environment import CliportEnv, pixel_action, pose_to_action
@@ -27,13 +29,10 @@ def make(task_id: str, mode: str = "train", **options) -> CliportEnv:
 
 
 def policy_input(obs: dict) -> np.ndarray:
-    """[320, 160, 6] float32: color in 0..255 then the height (metres) three times (C.2)."""
+    """``[6, 320, 160]`` float32 (channels first): color in 0..255 then the height (metres)
+    three times (C.2); see :func:`cliport.geometry.policy_image`."""
     try:
         color, height = obs["color"], obs["height"]
     except (KeyError, TypeError) as exc:
         raise ValueError("observation must be a dict with 'color' and 'height'") from exc
-    color = np.asarray(color)
-    height = np.asarray(height, dtype=np.float32)
-    if color.shape != (320, 160, 3) or height.shape != (320, 160):
-        raise ValueError(f"observation shapes must be color (320, 160, 3) and height (320, 160), got {color.shape} and {height.shape}")
-    return np.concatenate([color.astype(np.float32), np.repeat(height[..., None], 3, axis=-1)], axis=-1)
+    return geometry.policy_image(color, height)
