@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 from dataclasses import asdict, dataclass, field
@@ -102,35 +101,69 @@ def goal_image(data_dir: str | os.PathLike, task: str, split: str, seed: int) ->
 # ----------------------------------------------------------------------------- one episode
 
 
-def run_episode(policy, env, seed: int, goal_kind: str, goal_obs=None) -> EpisodeResult:
-    """Replay scene ``seed`` with ``policy`` until done or the task's step limit."""
+@dataclass
+class RolloutStep:
+    """The state of a rollout after ``step`` actions (0: right after the reset)."""
+
+    step: int
+    obs: dict
+    info: dict
+    action: object | None  # the policy's Action that led here; None at step 0
+    reward: float  # of that action
+    total: float  # the episode's reward so far (0-1)
+    terminated: bool
+    truncated: bool
+    max_steps: int
+
+    @property
+    def done(self) -> bool:
+        return self.terminated or self.truncated or self.step >= self.max_steps
+
+
+def rollout(policy, env, seed: int, goal_kind: str | None = None, goal_obs=None, instruction: str | None = None):
+    """Play scene ``seed`` with ``policy``: yields a :class:`RolloutStep` after the reset and
+    after each action, until the episode ends or reaches the task's step limit.
+
+    The goal each step: the instruction (``instruction`` if given, else the task's current
+    ``lang_goal``), ``goal_obs`` for image-goal policies, or none. The one rollout loop of the
+    library (evaluation and ``cliport show`` both use it).
+    """
     from cliport import envs
 
+    goal_kind = goal_kind or getattr(policy, "goal_kind", "language")
     obs, info = env.reset(seed=int(seed))
-    max_steps = int(info["max_steps"])  # read after reset: some tasks set it there
-    instruction = info.get("lang_goal")
-    total, steps, reasons = 0.0, 0, []
-    done = False
-    while not done and steps < max_steps:
+    state = RolloutStep(0, obs, info, None, 0.0, 0.0, False, False, int(info["max_steps"]))  # set at reset by some tasks
+    yield state
+    while not state.done:
         if goal_kind == "language":
-            goal = info["lang_goal"]
+            goal = instruction or state.info["lang_goal"]
         elif goal_kind == "image":
             goal = goal_obs
         else:
             goal = None
-        action = policy.act(envs.policy_input(obs), goal)
+        action = policy.act(envs.policy_input(state.obs), goal)
         obs, reward, terminated, truncated, info = env.step(action.env_action())
-        total += float(reward)
-        steps += 1
+        state = RolloutStep(state.step + 1, obs, info, action, float(reward), state.total + float(reward),
+                            bool(terminated), bool(truncated), state.max_steps)
+        yield state
+
+
+def run_episode(policy, env, seed: int, goal_kind: str, goal_obs=None) -> EpisodeResult:
+    """Replay scene ``seed`` with ``policy`` until done or the task's step limit."""
+    reasons = []
+    for state in rollout(policy, env, seed, goal_kind, goal_obs):
+        if state.step == 0:
+            instruction = state.info.get("lang_goal")
+            continue
         for key in ("failure", "failure_reason"):
-            if info.get(key):
-                reasons.append(f"step {steps}: {info[key]}")
-        done = bool(terminated or truncated)
+            if state.info.get(key):
+                reasons.append(f"step {state.step}: {state.info[key]}")
+    total, steps, max_steps, info = state.total, state.step, state.max_steps, state.info
     success = bool(info.get("success", total >= 0.99))
     if not success:
-        if steps >= max_steps and not terminated:
+        if steps >= max_steps and not state.terminated:
             reasons.append(f"step limit reached ({max_steps} actions)")
-        elif truncated and not terminated:
+        elif state.truncated and not state.terminated:
             reasons.append("episode truncated by the environment")
         else:
             reasons.append(f"episode ended without success (score {100.0 * total:.1f})")

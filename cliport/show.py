@@ -111,32 +111,14 @@ def _frame(color: np.ndarray, lines: list[str]) -> np.ndarray:
 
 def rollout_frames(policy, env, seed: int, instruction: str | None = None, goal_obs=None) -> tuple[list[np.ndarray], float]:
     """Play scene ``seed``; one frame per observation. Returns (frames, score 0-100)."""
-    from cliport import envs
+    from cliport.evaluate import rollout
 
-    obs, info = env.reset(seed=int(seed))
-    max_steps = int(info["max_steps"])
-    total, step, done = 0.0, 0, False
     frames = []
-
-    def text():
-        goal_text = instruction or info.get("lang_goal") or ""
-        return [f"{goal_text}", f"step {step}/{max_steps}   score {100 * total:.1f}"]
-
-    frames.append(_frame(np.asarray(obs["color"]), text()))
-    while not done and step < max_steps:
-        if policy.goal_kind == "language":
-            goal = instruction or info["lang_goal"]
-        elif policy.goal_kind == "image":
-            goal = goal_obs
-        else:
-            goal = None
-        action = policy.act(envs.policy_input(obs), goal)
-        obs, reward, terminated, truncated, info = env.step(action.env_action())
-        total += float(reward)
-        step += 1
-        done = bool(terminated or truncated)
-        frames.append(_frame(np.asarray(obs["color"]), text()))
-    return frames, 100.0 * total
+    for state in rollout(policy, env, seed, goal_obs=goal_obs, instruction=instruction):
+        goal_text = instruction or state.info.get("lang_goal") or ""
+        lines = [f"{goal_text}", f"step {state.step}/{state.max_steps}   score {100 * state.total:.1f}"]
+        frames.append(_frame(np.asarray(state.obs["color"]), lines))
+    return frames, 100.0 * state.total
 
 
 def save_video(frames: list[np.ndarray], out: str | Path, fps: float = 2.0) -> None:
