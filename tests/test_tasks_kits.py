@@ -472,7 +472,14 @@ def _fake_google_folder(root):
     tex[::2] = 200
     h = 0.01  # meshes about 2 cm across; scaled by 5 x the leaf side as the original
     verts = [(x, y, z) for x in (-h, h) for y in (-h, h) for z in (-h / 2, h / 2)]
-    faces = [(1, 3, 4, 2), (5, 6, 8, 7), (1, 2, 6, 5), (3, 7, 8, 4), (1, 5, 7, 3), (2, 4, 8, 6)]
+    # Faces counter-clockwise seen from outside (outward normals), as in real scanned meshes.
+    # Both renderers cull back faces: an inside-out box shows only the inside of its bottom
+    # face, which lies on the ground under the workspace plate, so the oracle's view never
+    # contains the object.
+    faces = [(1, 2, 4, 3), (5, 7, 8, 6), (1, 5, 6, 2), (3, 4, 8, 7), (1, 3, 7, 5), (2, 6, 8, 4)]
+    v = np.array(verts)
+    volume = sum(np.dot(v[f[0] - 1], np.cross(v[f[k] - 1], v[f[k + 1] - 1])) for f in faces for k in (1, 2)) / 6
+    assert volume == pytest.approx((2 * h) ** 2 * h)  # positive: outward normals
     text = "".join(f"v {x} {y} {z}\n" for x, y, z in verts) + "".join("f " + " ".join(map(str, f)) + "\n" for f in faces)
     for name in objects.GOOGLE_OBJECT_NAMES:
         stem = name.replace(" ", "_")
@@ -481,20 +488,19 @@ def _fake_google_folder(root):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="known regression: with the test's stand-in Google meshes the oracle finds "
-                   "no goal object in its view after reset (oracle_action() is None on seeds 0-3, both renderers)")
 def test_google_variants_load_from_a_user_folder(asset_cache, monkeypatch, tmp_path):
     _fake_google_folder(tmp_path / "google")
     monkeypatch.setenv(objects.GOOGLE_OBJECTS_ENV, str(tmp_path))  # the parent of google/ works too
-    # Loading from the folder is what is tested; the oracle's success on the test's stand-in meshes
-    # is checked with the slight tilt (with the original's nearly upside-down drop, the default for
-    # the real objects, the oracle failed this seed on the stand-ins).
-    env = _make("packing-unseen-google-objects-group", "test", tilt="slight")
+    # Loading from the folder is what is tested, with the default drop (the original's, nearly
+    # upside down); the oracle packs the stand-ins, which it sees in its view.
+    env = _make("packing-unseen-google-objects-group", "test")
     try:
         obs, info = env.reset(seed=2)
         (goal,) = env.task.goals
         name = goal.lang_goal[len("pack all the "):-len(" objects in the brown box")]
         assert name in objects.GOOGLE_UNSEEN_EVAL and len(goal.objs) >= 2
+        _, _, mask = env.get_true_image()
+        assert all((mask == body).any() for body, _ in goal.objs)  # the oracle sees what it packs
         total, _ = _episode(env, seed=2)
         assert total >= 0.99
     finally:
