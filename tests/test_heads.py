@@ -559,3 +559,29 @@ def test_real_resnet43_heads_full_size():
     loss.backward()
     grads = [p.grad for p in place.parameters()]
     assert all(g is not None for g in grads) and sum(bool(g.abs().sum() > 0) for g in grads) >= 0.9 * len(grads)
+
+
+def test_act_composes_the_place_yaw_from_the_pick_and_the_relative_transport_angle(monkeypatch):
+    """The transport is trained on the place angle relative to the pick, so the place pose's
+    yaw is -(pick angle + transport angle); the original's -transport alone agrees only while
+    the pick has one rotation."""
+    import numpy as np
+
+    from cliport.heads.losses import HeadOutput
+
+    policy = cliport.create_policy("transporter", ["place.n_rotations=4"])
+    t0, t1 = math.pi / 2, math.pi / 4
+
+    def fixed(pixel, theta):
+        return lambda image, goal=None, pivot=None: HeadOutput(
+            torch.tensor([pixel]), torch.tensor([theta]), torch.zeros(1, 1, 320, 160))
+
+    monkeypatch.setattr(policy.pick, "predict", fixed((100, 50), t0))
+    monkeypatch.setattr(policy.place, "predict", fixed((200, 80), t1))
+    obs = {"color": np.zeros((320, 160, 3), np.uint8), "height": np.zeros((320, 160), np.float32)}
+    action = policy.act(obs)
+    assert (action.pick, action.place) == ((100, 50), (200, 80))
+    assert action.pick_pose[3] == pytest.approx(-t0)
+    assert action.place_pose[3] == pytest.approx(-(t0 + t1))
+    monkeypatch.setattr(policy.pick, "predict", fixed((100, 50), 0.0))
+    assert policy.act(obs).place_pose[3] == pytest.approx(-t1)  # one pick rotation: the original's -t1
