@@ -28,12 +28,10 @@ import copy
 import csv
 import io
 import json
-import math
 import sys
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import yaml
