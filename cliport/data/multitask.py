@@ -12,7 +12,6 @@ The paper's groups (its appendix; ``RavensMultiTaskDataset`` in the original cod
 from __future__ import annotations
 
 import os
-from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
