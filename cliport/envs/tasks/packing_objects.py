@@ -23,13 +23,11 @@ is tested everywhere.
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from .. import assets, objects
 from ...geometry import quat_multiply
-from ..task import Task, box_points, multiply, yaw_pose
+from ..task import Task, multiply
 from . import register
 
 SEQ_TEMPLATE = "pack the {obj} in the brown box"
