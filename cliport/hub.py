@@ -15,7 +15,6 @@ only ``*.json``, ``*.safetensors`` and ``README.md`` are fetched, never a pickle
 """
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import tempfile
