@@ -7,7 +7,7 @@ build their FCNs from it with their own output fusion and channel count.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Annotated, Any, Literal, Sequence
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import torch
