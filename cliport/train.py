@@ -12,18 +12,14 @@ exactly the samples of one process at batch ``W*B``.
 """
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
-import math
 import os
 import sys
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Sequence
 
-import numpy as np
 import torch
 
 from cliport import checkpoint as ckpt
