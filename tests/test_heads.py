@@ -11,11 +11,6 @@ import cliport
 from cliport import geometry
 from cliport.features import expand_batch
 from cliport.heads import (
-    Attention,
-    AttentionImageGoal,
-    Rotator,
-    Transport,
-    TransportImageGoal,
     correlate,
     decode,
     heatmap_cross_entropy,
