@@ -122,11 +122,11 @@ def run_one(args) -> dict:
             optimizer.zero_grad(set_to_none=True)
             with autocast():
                 pick_loss, t_pf = timed(lambda: policy.pick.loss(batch["image"], goal, batch["pick"], batch["pick_theta"]))
-            _, t_pb = timed(lambda: pick_loss.backward())
+            _, t_pb = timed(pick_loss.backward)
             with autocast():
                 place_loss, t_qf = timed(lambda: policy.place.loss(batch["image"], goal, batch["place"],
                                                                    batch["place_theta"], pivot=batch["pick"]))
-            _, t_qb = timed(lambda: place_loss.backward())
+            _, t_qb = timed(place_loss.backward)
             _, t_s = timed(lambda: optimizer.step())
             total = time.perf_counter() - start
             losses.append(float(pick_loss) + float(place_loss))
