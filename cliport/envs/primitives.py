@@ -26,7 +26,7 @@ def offset(pose, dz: float):
 
 def _down_to_floor(pose):
     """Pose below ``pose`` along its own -z, at world height FLOOR_Z (or 0.5 m away if tilted)."""
-    pos, rot = np.asarray(pose[0], dtype=np.float64), np.asarray(pose[1], dtype=np.float64)
+    pos = np.asarray(pose[0], dtype=np.float64)
     axis = offset(pose, 1.0)[0] - pos
     dz = (pos[2] - FLOOR_Z) / axis[2] if axis[2] > 0.2 else 0.5
     return offset(pose, -dz)
