@@ -9,8 +9,8 @@ docs/adding-a-task.md for a worked example.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Any, Sequence
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -360,7 +360,7 @@ class Task:
         matches = goal.matches.copy()
         poses = [env.pose(obj) for obj, _ in goal.objs]
         if not goal.replace:
-            for i, (obj, symmetry) in enumerate(goal.objs):
+            for i, (_, symmetry) in enumerate(goal.objs):
                 for j in np.flatnonzero(goal.matches[i]):
                     if self.is_match(poses[i], goal.targets[j], symmetry):
                         matches[i, :] = 0
