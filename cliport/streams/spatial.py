@@ -142,7 +142,7 @@ class ResNetLang(_ResNet43Parts):
         self.lang_fuse1 = FUSIONS.build(lang_fusion, "lang_fusion", channels=512, vector_dim=dim)
         self.lang_fuse2 = FUSIONS.build(lang_fusion, "lang_fusion", channels=256, vector_dim=dim)
         self.lang_fuse3 = FUSIONS.build(lang_fusion, "lang_fusion", channels=128, vector_dim=dim)
-        for i, f in enumerate((self.lang_fuse1, self.lang_fuse2, self.lang_fuse3), 1):
+        for f in (self.lang_fuse1, self.lang_fuse2, self.lang_fuse3):
             if f.out_channels != f.channels:
                 raise ValueError(
                     f"resnet_lang: lang_fusion {lang_fusion.get('type')!r} changes the channel count "
