@@ -6,7 +6,7 @@ import torch
 
 from cliport.data.augment import AugmentConfig, sample_transform, transform_matrix, transform_pixel, warp
 from cliport.data.dataset import sample_from_episode
-from cliport.data.episode import Episode, Step, encode_steps, read_episode, write_episode
+from cliport.data.episode import Step, read_episode, write_episode
 
 
 def test_matrix_matches_original_definition():
@@ -118,7 +118,6 @@ def test_warp_zero_border_and_identity():
 
 
 def _episode(tmp_path, seq_goal=False):
-    rng = np.random.default_rng(3)
     steps = []
     blocks = [(60, 40), (150, 100), (250, 60)]
     for t in range(3):
