@@ -255,7 +255,7 @@ def test_info_contract(bowl_env):
         assert key in info
     assert info["score"] == 0.0 and info["steps"] == 0 and info["success"] is False
     assert info["seed"] == 3
-    for body, (pos, rot, dims) in info["objects"].items():
+    for pos, rot, dims in info["objects"].values():
         assert len(pos) == 3 and len(rot) == 3 + 1 and len(dims) == 3
     assert obs in bowl_env.observation_space
 
