@@ -73,7 +73,7 @@ def test_from_a_hub_repo_id_through_the_cache(tmp_path, policy):
     loaded = cliport.from_pretrained("someone/cliport-transporter", cache_dir=str(tmp_path / "hub"),
                                      local_files_only=True)
     _same_weights(policy, loaded)
-    with pytest.raises(Exception):
+    with pytest.raises(FileNotFoundError):  # huggingface_hub.errors.LocalEntryNotFoundError
         cliport.from_pretrained("someone/not-there", cache_dir=str(tmp_path / "hub"), local_files_only=True)
 
 
