@@ -418,7 +418,7 @@ def test_pose_metric_recognises_a_shape_in_its_hole_with_its_symmetry(asset_cach
                 (body, sym), target = goal.objs[0], goal.targets[0]
                 pos, yaw = np.asarray(target[0]), yaw_from_quat(target[1])
 
-                def reward_at(dyaw, dxy=(0.0, 0.0)):
+                def reward_at(dyaw, dxy=(0.0, 0.0), pos=pos, body=body, yaw=yaw, goal=goal):
                     p = pos + np.array([dxy[0], dxy[1], 0.0])
                     env.client.resetBasePositionAndOrientation(body, p.tolist(), quat_from_yaw(yaw + dyaw))
                     return env.task.step_reward(env, goal)
@@ -522,7 +522,7 @@ def test_google_variants_load_from_a_user_folder(asset_cache, monkeypatch, tmp_p
 def test_packing_unseen_shapes_scores_zero_or_one_by_default(asset_cache):
     """The original sampled one point per shape (its origin), so a step scores 0 or 1 as in the
     paper's table; ``zone_points="mesh"`` is the partial-credit option."""
-    from cliport.envs.task import apply, invert
+    from cliport.envs.task import apply
 
     for options, partial in (({}, False), ({"zone_points": "mesh"}, True)):
         env = _make("packing-unseen-shapes", "test", **options)
