@@ -73,7 +73,7 @@ _build_path: contextvars.ContextVar[str] = contextvars.ContextVar("cliport_build
 # component's constructor while it runs. A parent may pass such a node on as a template (the
 # policy's ``streams`` go to both heads); built there, its errors still name the path a user
 # can set (``streams.semantic.vision.weights``), not where the template was used.
-_spec_paths: contextvars.ContextVar[dict[int, str]] = contextvars.ContextVar("cliport_spec_paths", default={})
+_spec_paths: contextvars.ContextVar[dict[int, str]] = contextvars.ContextVar("cliport_spec_paths", default={})  # noqa: B039 - read only: build() sets a new dict, never mutates it
 
 
 def registries() -> dict[str, "Registry"]:
