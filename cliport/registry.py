@@ -312,8 +312,16 @@ class Registry:
         missing = [n for n, o in options.items() if o.derived and o.required and n not in derived]
         if missing:
             raise SpecError(path, f"{resolved['type']!r} needs derived values {missing} from its parent")
+        undeclared = sorted(k for k in derived if k not in options)
+        if undeclared:
+            raise SpecError(path, f"{resolved['type']!r} does not declare {undeclared}, which its parent derives "
+                            f"and passes; declare them as Annotated[..., DERIVED] constructor arguments")
         kwargs = {k: v for k, v in resolved.items() if k != "type"}
-        kwargs.update({k: v for k, v in derived.items() if k in options})
+        for k, v in derived.items():
+            if not options[k].derived and k in node and _differs(v, kwargs[k]):
+                raise SpecError(_join(path, k), f"the spec sets {k}={kwargs[k]!r}, but the parent of "
+                                f"{resolved['type']!r} builds it with {k}={v!r}; remove the option from the spec")
+            kwargs[k] = v
         nodes = {id(v): _join(path, k) for k, v in kwargs.items() if k in resolved and isinstance(v, dict)}
         token = _build_path.set(path)
         paths_token = _spec_paths.set({**_spec_paths.get(), **nodes})
@@ -330,6 +338,13 @@ class Registry:
 
     def __repr__(self) -> str:
         return f"Registry({self.role!r}, {len(self._entries)} entries)"
+
+
+def _differs(a: Any, b: Any) -> bool:
+    try:
+        return bool(a != b)
+    except Exception:  # values without a plain truth value (tensors, arrays): compare identity
+        return a is not b
 
 
 # One registry per role. Components register themselves where they are defined; the package's

@@ -228,3 +228,18 @@ def test_a_template_built_by_a_child_names_the_path_the_spec_writes():
     assert str(info.value).startswith("template.weights:")
     built = WHOLES.build({**spec, "template": {"type": "needs_file"}})
     assert isinstance(built.left.inner, NeedsFile)
+
+
+def test_a_derived_value_the_child_does_not_declare_is_an_error():
+    with pytest.raises(SpecError, match=r"^head: 'linear' does not declare \['depth'\], which its parent derives"):
+        PARTS.build({"type": "linear"}, "head", channels=2, depth=3)
+
+
+def test_a_parent_may_not_override_an_option_the_spec_sets():
+    # Passing a settable option the spec leaves at its default is the parent's choice ...
+    assert PARTS.build({"type": "linear"}, "head", channels=2, width=16).width == 16
+    # ... and the same value as the spec's is no conflict; a different one is refused.
+    assert PARTS.build({"type": "linear", "width": 16}, "head", channels=2, width=16).width == 16
+    with pytest.raises(SpecError, match=r"^head\.width: the spec sets width=8, but the parent of 'linear' "
+                                        r"builds it with width=16"):
+        PARTS.build({"type": "linear", "width": 8}, "head", channels=2, width=16)

@@ -72,9 +72,15 @@ class TwoStream(nn.Module):
         lateral_channels = list(self.spatial.lateral_channels) if laterals else None
         if laterals and not lateral_channels:
             raise ValueError(f"two_stream: laterals=True but spatial stream {spatial!r} produces none")
-        self.semantic = STREAMS.build(
-            semantic, "semantic", in_channels=in_channels, out_channels=out_channels, lateral_channels=lateral_channels
-        )
+        derived = {"in_channels": in_channels, "out_channels": out_channels}
+        if isinstance(semantic, dict) and semantic.get("type") in STREAMS and \
+                "lateral_channels" not in STREAMS.options(semantic["type"]):
+            if laterals:
+                raise ValueError(f"two_stream: laterals=True but semantic stream {semantic['type']!r} takes none; "
+                                 "set laterals: false")
+        else:
+            derived["lateral_channels"] = lateral_channels
+        self.semantic = STREAMS.build(semantic, "semantic", **derived)
         self.fusion = FUSIONS.build(output_fusion, "output_fusion", channels=out_channels)
         if getattr(self.fusion, "out_channels", out_channels) != out_channels:
             raise ValueError(
@@ -114,10 +120,12 @@ def build_fcn(spec, name: str | None, *, in_channels: int, out_channels: int,
     """Build an FCN from its spec node (``one_stream`` or ``two_stream``).
 
     ``name`` is the option name under which the parent holds the spec (for error paths);
-    ``output_fusion`` is the fusion spec a head chooses for two-stream FCNs (ignored by
-    ``one_stream``). An already-built module passes through unchanged.
+    ``output_fusion`` is the fusion spec a head chooses for two-stream FCNs (passed only to FCN
+    types that declare it: ``one_stream`` has none). An already-built module passes through
+    unchanged.
     """
     derived = {"in_channels": in_channels, "out_channels": out_channels}
-    if output_fusion is not None:
+    fcn_type = spec.get("type") if isinstance(spec, dict) else None
+    if output_fusion is not None and (fcn_type not in FCNS or "output_fusion" in FCNS.options(fcn_type)):
         derived["output_fusion"] = output_fusion
     return FCNS.build(spec, name, **derived)
