@@ -85,9 +85,6 @@ class PackingBoxesPairs(Task):
     #: height bound of the zone metric (a tight bound discourages stacking boxes in the container)
     zone_z_max = 0.0525
     n_distractors = 4
-    #: a gentle final descent (0.1 mm per simulation step): a box that lands faster bounces and
-    #: slides out of its tight slot after release
-    primitive_options = {"descent_step": 0.0001}
     margin = 0.01
     min_object_dim = 0.05
     #: ``True`` puts each box's target at its slot resting on the container's bottom plate;
