@@ -244,3 +244,73 @@ def test_evaluation_uses_the_datasets_renderer_and_refuses_mixed_ones(tmp_path):
     _manifest(tmp_path, "other", "val", None)
     with pytest.warns(UserWarning, match="record no renderer"):
         assert evaluate.dataset_renderer(tmp_path, "other", "val") == "auto"
+
+
+# -- one mesh file at several scales ------------------------------------------------------------
+
+#: a closed box 2 cm across (outward normals), the mesh every scaled body below is loaded from
+_BOX_OBJ = "".join(f"v {x} {y} {z}\n" for x in (-0.01, 0.01) for y in (-0.01, 0.01) for z in (-0.005, 0.005)) + (
+    "f 1 2 4 3\nf 5 7 8 6\nf 1 5 6 2\nf 3 4 8 7\nf 1 3 7 5\nf 2 6 8 4\n")
+
+_BOX_URDF = """<?xml version="1.0"?>
+<robot name="box"><link name="base">
+  <inertial><mass value="0.1"/><inertia ixx="1" ixy="0" ixz="0" iyy="1" iyz="0" izz="1"/></inertial>
+  <visual><geometry><mesh filename="box.obj" scale="{s} {s} {s}"/></geometry></visual>
+  <collision><geometry><mesh filename="box.obj" scale="{s} {s} {s}"/></geometry></collision>
+</link></robot>
+"""
+
+
+def _scaled_boxes_drawn(renderer: str, folder) -> tuple[str, list[int]]:
+    """(renderer, oracle-view pixels of each body) for one box mesh loaded six times in one
+    scene: at mesh scales 1, 2, 3 in the URDF, then at globalScaling 3, 2, 1."""
+    (folder / "box.obj").write_text(_BOX_OBJ)
+    env = make("put-block-in-bowl-seen-colors", mode="val", renderer=renderer)
+    try:
+        env.reset(seed=1)
+        for body in env.all_object_ids():
+            env.client.removeBody(body)
+        env.obj_ids = {k: [] for k in env.obj_ids}
+        bodies = []
+        for i, s in enumerate((1, 2, 3)):
+            urdf = folder / f"box-{s}.urdf"
+            urdf.write_text(_BOX_URDF.format(s=s))
+            bodies.append(env.add_object(str(urdf), ((0.4, -0.35 + 0.25 * i, 0.02), (0, 0, 0, 1)), category="fixed"))
+        for i, g in enumerate((3, 2, 1)):
+            bodies.append(env.add_object(str(folder / "box-1.urdf"), ((0.6, -0.35 + 0.25 * i, 0.02), (0, 0, 0, 1)),
+                                         category="fixed", scale=g))
+        _, _, mask = env.get_true_image()
+        return env.renderer, [int((mask == b).sum()) for b in bodies]
+    finally:
+        env.close()
+
+
+def test_one_mesh_file_at_several_scales_is_drawn_at_each_scale(tmp_path):
+    # EGL draws every body of one mesh file name at the first such body's scale unless each
+    # scale gets its own name; TinyRenderer never did
+    renderer, egl = _scaled_boxes_drawn("auto", tmp_path)
+    if renderer != "egl":
+        pytest.skip("the EGL renderer plugin does not load here")
+    _, tiny = _scaled_boxes_drawn("tiny", tmp_path)
+    # scales 1, 2, 3 then 3, 2, 1: about 41, 164 and 369 cells of 3.125 mm
+    assert tiny[0] < tiny[1] < tiny[2] and tiny[3] > tiny[4] > tiny[5], tiny
+    for e, t in zip(egl, tiny):
+        assert abs(e - t) <= 0.25 * t, f"EGL draws {egl} pixels, TinyRenderer {tiny}"
+
+
+@pytest.mark.parametrize("task", ["packing-seen-builtin-objects-group", "packing-unseen-builtin-objects-group"])
+def test_repeated_objects_at_other_scales_are_drawn_at_their_own_size(task):
+    counts = {}
+    for r in ("auto", "tiny"):
+        env = make(task, mode="val", renderer=r)
+        try:
+            if r == "auto" and env.renderer != "egl":
+                pytest.skip("the EGL renderer plugin does not load here")
+            env.reset(seed=1)
+            _, _, mask = env.get_true_image()
+            counts[env.renderer] = {b: int((mask == b).sum()) for b in env.obj_ids["rigid"]}
+        finally:
+            env.close()
+    assert counts["egl"].keys() == counts["tiny"].keys()
+    for b, t in counts["tiny"].items():
+        assert t > 0 and abs(counts["egl"][b] - t) <= 0.25 * t, f"{task}: EGL {counts['egl']}, TinyRenderer {counts['tiny']}"

@@ -130,6 +130,12 @@ def path(name: str) -> str:
     return _materialise(name, _BUILDERS[name]())
 
 
+def derived_urdf(stem: str, text: str) -> str:
+    """Write URDF ``text`` (made from another file, every path in it absolute) into the cache
+    like a named asset (content-hashed folder, atomic write) and return its path."""
+    return _materialise(stem, {f"{stem}.urdf": text})
+
+
 def _format_value(v) -> str:
     if isinstance(v, float):
         return repr(round(v, 9))

@@ -11,6 +11,8 @@ from __future__ import annotations
 import contextlib
 import importlib.util
 import math
+import os
+import xml.etree.ElementTree as ET
 from typing import Any
 
 import gymnasium as gym
@@ -180,6 +182,7 @@ class CliportEnv(gym.Env):
         self._true_image = None
         self._footprints = {}
         self._sources = {}
+        self._drawn_meshes = {}
         self.plane_id = c.loadURDF(assets.path("plane"), [0, 0, -0.001], useFixedBase=True)
         self.workspace_id = c.loadURDF(assets.path("workspace"), [0.5, 0, 0], useFixedBase=True)
         ee_cls = END_EFFECTORS.get(self.task.ee)
@@ -200,7 +203,8 @@ class CliportEnv(gym.Env):
             raise ValueError(f"object category must be one of {sorted(self.obj_ids)}, got {category!r}")
         pos, rot = pose
         body = self.client.loadURDF(
-            urdf, [float(x) for x in pos], [float(x) for x in rot], useFixedBase=category == "fixed", globalScaling=scale,
+            self._distinct_meshes(str(urdf), float(scale)), [float(x) for x in pos], [float(x) for x in rot],
+            useFixedBase=category == "fixed", globalScaling=scale,
         )
         if color is not None:
             self.set_color(body, color)
@@ -210,6 +214,49 @@ class CliportEnv(gym.Env):
             self.object_sizes[body] = tuple(float(s) for s in size)
         self._true_image = None
         return body
+
+    def _distinct_meshes(self, urdf: str, scale: float) -> str:
+        """The URDF to load for ``urdf`` at ``globalScaling`` ``scale``: ``urdf`` itself, unless
+        one of its visual mesh files was already loaded in this scene at another scale (mesh
+        scale times ``globalScaling``). The EGL renderer plugin draws every body of one mesh
+        file name at the scale of the first one loaded (until ``resetSimulation``), so such a
+        mesh is named by another spelling of its path (``dir/./name``, ``dir/././name``, ...:
+        the same file, so relative ``mtllib`` and texture references still resolve) in a copy of
+        the URDF written to the asset cache. TinyRenderer and the physics read the same files."""
+        try:
+            root = ET.parse(urdf).getroot()
+        except (OSError, ET.ParseError):
+            return urdf  # let PyBullet report it
+        base = os.path.dirname(os.path.abspath(urdf))
+        drawn = self._drawn_meshes
+        changed = False
+        for visual in root.iter("visual"):
+            for mesh in visual.iter("mesh"):
+                name = mesh.get("filename")
+                if not name:
+                    continue
+                path = name if os.path.isabs(name) else os.path.join(base, name)
+                try:
+                    size = tuple(float(x) * scale for x in (mesh.get("scale") or "1 1 1").split())
+                except ValueError:
+                    continue
+                folder, leaf = os.path.split(path)
+                spelling, k = path, 0
+                while drawn.setdefault(spelling, size) != size:
+                    k += 1
+                    spelling = folder + "/." * k + "/" + leaf
+                if k:
+                    mesh.set("filename", spelling)
+                    changed = True
+        if not changed:
+            return urdf
+        # the copy lives in another folder: every other relative file name becomes absolute
+        for node in root.iter():
+            name = node.get("filename")
+            if name and not os.path.isabs(name):
+                node.set("filename", os.path.join(base, name))
+        stem = "scaled-" + os.path.splitext(os.path.basename(urdf))[0]
+        return assets.derived_urdf(stem, ET.tostring(root, encoding="unicode"))
 
     def set_color(self, body: int, color) -> None:
         """Recolor every visual shape of ``body`` (RGB or RGBA, 0..1); remembered in
