@@ -227,7 +227,8 @@ def test_spatial_shapes_full_size(name, size, out):
 def test_resnet45_laterals_at_pick_size():
     net = stream({"type": "resnet45_10s"}, 1)
     assert net.lateral_channels == [1024, 512, 256, 128, 64, 32]
-    assert type(net).lateral_channels == net.lateral_channels  # known before building
+    # known before building: two_stream's spec validation reads it from the registered class
+    assert STREAMS.get("resnet45_10s").lateral_channels == [1024, 512, 256, 128, 64, 32]
     with torch.no_grad():
         y, lats = net(raw_input(1, 320, 160))
     assert y.shape == (1, 1, 320, 160)
@@ -279,7 +280,10 @@ def test_lingunet_sizes_from_the_encoder():
         (64, 1024), (32, 512), (16, 256), (64, 128), (32, 64), (16, 32)]
     # skip concatenations: [layer3; x], [layer2; x], [layer1; x]
     assert [u.conv.net[0].in_channels for u in net.ups] == [128 + 128, 64 + 64, 32 + 32]
-    assert n_params(net.vision) == 0 or all(not p.requires_grad for p in net.vision.parameters())
+    # the decoder's own layers train; the frozen encoder's weights stay out of the trainable set
+    trainable = {name for name, p in net.named_parameters() if p.requires_grad}
+    own = {name for name, _ in net.named_parameters() if not name.startswith("vision.")}
+    assert own and trainable == own
     assert net.uses_language and net.takes_laterals and net.lateral_channels == []
 
 
@@ -530,18 +534,12 @@ def test_two_stream_needs_an_output_fusion_and_clean_specs():
 
 
 # --------------------------------------------------------------------------------------------
-# With the real CLIP encoders (random weights, nothing downloaded), where they are available.
+# With the real CLIP encoders (random weights, nothing downloaded).
 
 
 def _real_encoders():
-    try:
-        importlib.import_module("cliport.encoders")
-    except ModuleNotFoundError as err:
-        if err.name and err.name.startswith("cliport.encoders"):
-            pytest.skip("cliport.encoders is not available")
-        raise
-    if "clip_rn50" not in VISION_ENCODERS or "clip_text" not in TEXT_ENCODERS:
-        pytest.skip("clip_rn50 / clip_text are not registered")
+    importlib.import_module("cliport.encoders")  # registers them
+    assert "clip_rn50" in VISION_ENCODERS and "clip_text" in TEXT_ENCODERS
     return {"type": "clip_rn50", "weights": None}, {"type": "clip_text", "weights": None}
 
 
@@ -557,7 +555,11 @@ def test_two_stream_with_real_clip_encoders():
     assert y.shape == (2, 1, 64, 64)
     y.mean().backward()
     assert fcn.semantic.conv1[0].weight.grad is not None
-    assert all(p.grad is None for p in fcn.semantic.vision.parameters())
+    # The frozen encoder's backbone is shared and held outside the module tree: no parameters of
+    # the FCN, and no gradient reaches it.
+    assert list(fcn.semantic.vision.parameters()) == []
+    backbone = list(fcn.semantic.vision.backbone.parameters())
+    assert backbone and all(p.grad is None and not p.requires_grad for p in backbone)
 
 
 def test_two_stream_channels_last_and_bf16_autocast():
