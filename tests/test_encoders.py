@@ -14,7 +14,6 @@ from cliport.encoders import (
     CLIP_MEAN,
     CLIP_STD,
     IMAGENET_MEAN,
-    ClipRN50,
     ClipText,
     DistilBert,
     ImageNetRN50,
@@ -29,7 +28,7 @@ STRIDES = [4, 4, 8, 16, 32]
 
 def _check_pyramid(feats, n, size):
     assert isinstance(feats, list) and len(feats) == 5
-    for f, c, s in zip(feats, CHANNELS, STRIDES):
+    for f, c, s in zip(feats, CHANNELS, STRIDES, strict=True):
         assert f.dtype == torch.float32
         assert tuple(f.shape) == (n, c, size // s, size // s)
         assert torch.isfinite(f).all()
@@ -168,7 +167,7 @@ def test_clip_loads_local_state_dict(tmp_path):
     with torch.no_grad():
         expected = reference.visual.forward_intermediates(x, intermediates_only=True)["image_intermediates"]
         expected_text = reference.encode_text(text.tokenize(["put the blue block on the green one"]))
-    for got, want in zip(vision(x), expected):
+    for got, want in zip(vision(x), expected, strict=True):
         assert torch.equal(got, want)
     assert torch.equal(text.encode(["put the blue block on the green one"]).sentence, expected_text)
 
@@ -208,7 +207,7 @@ def test_clip_loads_openai_torchscript_archive(tmp_path):
     x = _rgb(1, 64, seed=4)
     with torch.no_grad():
         expected = reference.visual.forward_intermediates(x, intermediates_only=True)["image_intermediates"]
-    for got, want in zip(vision(x), expected):
+    for got, want in zip(vision(x), expected, strict=True):
         torch.testing.assert_close(got, want)
     os.remove(path)
 
@@ -222,7 +221,7 @@ def test_clip_half_precision_keeps_float32_outputs():
     assert fp32.shared is not vision.shared
     x = _rgb(1, 32, seed=5)
     half, full = vision(x), fp32(x)
-    for h, f in zip(half, full):
+    for h, f in zip(half, full, strict=True):
         assert h.dtype == torch.float32
         assert (h - f).abs().max() <= 0.05 * f.abs().max() + 1e-3
 
@@ -293,7 +292,7 @@ def test_imagenet_rn50_loads_local_state_dict(tmp_path):
     for spec in ({"weights": str(path)}, {"weights": str(pth), "frozen": False}):
         enc = VISION_ENCODERS.build({"type": "imagenet_rn50", **spec})
         enc.eval()
-        for got, want in zip(enc(x), expected):
+        for got, want in zip(enc(x), expected, strict=True):
             assert torch.equal(got, want)
     # trainable: an ordinary module, gradients reach the backbone, no classifier kept
     assert enc.shared_entry is None and "resnet.layer4.2.conv3.weight" in enc.state_dict()
@@ -344,7 +343,7 @@ def test_frozen_random_init_is_reproducible_and_leaves_global_rng_alone():
     gc.collect()  # the only holder is gone, so the copy is freed ...
     assert all(id(e) != entry_id for e in shared_mod.live_shared_models())
     again = ImageNetRN50(weights=None)  # ... and rebuilt with the same weights
-    for a, b in zip(first, again(x)):
+    for a, b in zip(first, again(x), strict=True):
         assert torch.equal(a, b)
 
 
@@ -365,7 +364,7 @@ def test_to_moves_the_shared_model():
     assert a.shared.conv1.weight.dtype == torch.float16 and b.shared.conv1.weight.dtype == torch.float32
     b.double()  # the move itself succeeds; the first use names what is wrong
     with pytest.raises(TypeError, match="float32, float16 and bfloat16"):
-        b.shared
+        _ = b.shared
     if torch.cuda.is_available():  # pragma: no cover - only on machines with a GPU
         b.cuda()
         assert b.shared.conv1.weight.is_cuda
@@ -521,7 +520,7 @@ def _pyramid_shapes(feats, n, h, w, channels):
     # which is H/4 .. H/32 whenever the sides are multiples of 32 (the decoder pads to its skips otherwise)
     gh, gw = -(-h // 16), -(-w // 16)
     sizes = [(4 * gh, 4 * gw), (2 * gh, 2 * gw), (gh, gw), (-(-gh // 2), -(-gw // 2))]
-    assert [tuple(f.shape) for f in feats] == [(n, c, *hw) for c, hw in zip(channels, sizes)]
+    assert [tuple(f.shape) for f in feats] == [(n, c, *hw) for c, hw in zip(channels, sizes, strict=True)]
     if h % 32 == 0 and w % 32 == 0:
         assert sizes == [(h // s, w // s) for s in (4, 8, 16, 32)]
 
@@ -532,7 +531,7 @@ def test_open_clip_rn50_and_torchvision_resnet50_are_the_paper_encoders_bit_for_
     generic = VISION_ENCODERS.build({"type": "open_clip", "model": "RN50-quickgelu", "weights": None})
     assert generic.shared is legacy.shared  # one frozen copy serves both names
     assert generic.out_channels == CHANNELS and generic.strides == STRIDES and generic.mean == CLIP_MEAN
-    for a, b in zip(legacy(x), generic(x)):
+    for a, b in zip(legacy(x), generic(x), strict=True):
         assert torch.equal(a, b)
     old_text = TEXT_ENCODERS.build({"type": "clip_text", "weights": None})
     new_text = TEXT_ENCODERS.build({"type": "open_clip_text", "model": "RN50-quickgelu", "weights": None})
@@ -545,14 +544,14 @@ def test_open_clip_rn50_and_torchvision_resnet50_are_the_paper_encoders_bit_for_
     tv = VISION_ENCODERS.build({"type": "torchvision", "model": "resnet50", "weights": None})
     assert tv.shared is imnet.shared and tv.out_channels == CHANNELS and tv.strides == STRIDES
     assert tv.mean == IMAGENET_MEAN  # torchvision's DEFAULT weights' transforms
-    for a, b in zip(imnet(x), tv(x)):
+    for a, b in zip(imnet(x), tv(x), strict=True):
         assert torch.equal(a, b)
 
 
 def test_open_clip_vits_give_a_pyramid_at_any_input_size(tiny_open_clip):
     import open_clip
 
-    for name, registers in (("cliport-test-vit", 1), ("cliport-test-timm-vit", None)):
+    for name in ("cliport-test-vit", "cliport-test-timm-vit"):
         enc = VISION_ENCODERS.build({"type": "open_clip", "model": name, "weights": None, "blocks": [0, 1, 2, -1]})
         assert enc.strides == [4, 8, 16, 32] and enc.pyramid is not None
         dim = 64
@@ -648,7 +647,7 @@ def test_timm_local_checkpoint_and_offline_error(tmp_path, monkeypatch):
     enc = VISION_ENCODERS.build({"type": "timm", "model": "test_resnet", "weights": str(path)})
     x = _rgb(1, 32, seed=6)
     with torch.no_grad():
-        for got, want in zip(enc(x), reference(x)):
+        for got, want in zip(enc(x), reference(x), strict=True):
             assert torch.equal(got, want)
     from huggingface_hub import constants
 
@@ -679,7 +678,7 @@ def test_torchvision_backbones_by_spec(tmp_path):
             h = layer(h)
             if i in loaded._take:
                 want.append(h)
-    for got, ref in zip(loaded(x), want):
+    for got, ref in zip(loaded(x), want, strict=True):
         assert torch.equal(got, ref)
     nodes = VISION_ENCODERS.build({"type": "torchvision", "model": "regnet_x_400mf", "weights": None,
                                    "return_nodes": ["trunk_output.block1", "trunk_output.block2",
