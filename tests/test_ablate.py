@@ -11,7 +11,7 @@ import yaml
 import cliport
 from cliport import ablate
 from cliport import evaluate as ev
-from test_train import TASK, TINY_TRANSPORTER
+from helpers import TASK, TINY_TRANSPORTER
 
 ROOT = Path(__file__).resolve().parents[1]
 TABLES = sorted((ROOT / "ablations").glob("*.yaml"))

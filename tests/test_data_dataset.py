@@ -9,7 +9,7 @@ import torch
 from cliport.data.cache import EpisodeCache
 from cliport.data.dataset import DemoDataset, collate_batch, make_loader
 from cliport.data.demos import generate
-from cliport.data.episode import EpisodeError, read_episode
+from cliport.data.episode import EpisodeError
 from cliport.data.multitask import (
     ATTR_HELD_OUT_TASKS,
     GROUPS,
@@ -21,7 +21,7 @@ from cliport.data.multitask import (
 from cliport.data.sampler import TrainSampler, read_episode_by_seed, seeds, split_dir
 
 sys.path.insert(0, str(Path(__file__).parent))
-from test_data_fakeenv import fake_env_factory  # noqa: E402
+from helpers import fake_env_factory  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -15,7 +15,7 @@ from cliport.data.episode import read_episode
 from cliport.data.manifest import load_manifest, verify_dataset
 
 sys.path.insert(0, str(Path(__file__).parent))
-from test_data_fakeenv import expected_successes, fake_env_factory  # noqa: E402
+from helpers import expected_successes, fake_env_factory  # noqa: E402
 
 TASK = "fake-task"
 
@@ -174,14 +174,14 @@ def test_cameras_stored_only_when_asked(tmp_path):
 
 def test_cli_generates_and_resumes(tmp_path, capsys):
     args = ["--task", TASK, "--split", "val", "--n", "3", "--out", str(tmp_path), "--no-progress",
-            "--env-factory", "test_data_fakeenv:fake_env_factory"]
+            "--env-factory", "helpers:fake_env_factory"]
     assert demos_main(args) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["episodes"] == 3 and out["new"] == 3
     assert demos_main(args) == 0
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["attempts"] == 0
     bad = ["--task", TASK, "--split", "train", "--n", "2", "--out", str(tmp_path / "x"), "--no-progress",
-           "--env-factory", "test_data_fakeenv:fake_env_factory", "--env-option", "fail_all=true",
+           "--env-factory", "helpers:fake_env_factory", "--env-option", "fail_all=true",
            "--max-consecutive-failures", "3"]
     assert demos_main(bad) == 1
     assert "3 consecutive" in capsys.readouterr().err
@@ -204,7 +204,7 @@ def test_resume_after_sigkill_of_parallel_run(tmp_path):
     clean = _gen(tmp_path / "clean", "train", 10)
     script = (
         "import sys; sys.path.insert(0, sys.argv[1]);"
-        "from test_data_fakeenv import fake_env_factory;"
+        "from helpers import fake_env_factory;"
         "from cliport.data.demos import generate;"
         "generate('fake-task', 'train', 10, sys.argv[2], workers=2, env_factory=fake_env_factory,"
         " progress=False)"
@@ -262,7 +262,7 @@ def _alive(pid: int) -> bool:
 def test_workers_die_with_a_killed_parent(tmp_path):
     script = (
         "import sys; sys.path.insert(0, sys.argv[1]);"
-        "from test_data_fakeenv import fake_env_factory;"
+        "from helpers import fake_env_factory;"
         "from cliport.data.demos import generate;"
         "generate('fake-task', 'train', 60, sys.argv[2], workers=2, env_factory=fake_env_factory,"
         " progress=False)"

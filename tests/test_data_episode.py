@@ -184,9 +184,8 @@ def test_verify_cli_reports_bad_file(tmp_path, capsys):
     import sys
 
     sys.path.insert(0, str(__import__("pathlib").Path(__file__).parent))
-    from test_data_fakeenv import fake_env_factory
-
     from cliport.data.demos import generate
+    from helpers import fake_env_factory
 
     rep = generate("fake-task", "val", 3, tmp_path, env_factory=fake_env_factory, progress=False)
     assert data_main(["verify", str(rep.path)]) == 0

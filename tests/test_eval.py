@@ -9,7 +9,7 @@ import pytest
 
 from cliport import checkpoint as ckpt
 from cliport import evaluate as ev
-from test_train import TASK, e2e_data, e2e_run
+from helpers import TASK, e2e_data, e2e_run
 
 
 @pytest.fixture(scope="module")

@@ -89,7 +89,7 @@ def test_step_zero_is_the_untrained_policy_and_changes_no_draw(tmp_path):
     """A checkpoint at step 0 holds the initial weights; asking for it changes no loss."""
     import torch
     from safetensors.torch import load_file
-    from test_train import TASK as BOWL, TINY_TRANSPORTER, e2e_data
+    from helpers import TASK as BOWL, TINY_TRANSPORTER, e2e_data
 
     import cliport
     from cliport import checkpoint as ckpt
@@ -108,7 +108,7 @@ def test_step_zero_is_the_untrained_policy_and_changes_no_draw(tmp_path):
 
 
 def test_learning_curve_scores_every_checkpoint_and_draws_it(tmp_path):
-    from test_train import TASK as BOWL, TINY_TRANSPORTER, e2e_data
+    from helpers import TASK as BOWL, TINY_TRANSPORTER, e2e_data
 
     from cliport.learning import learning_curve, read_curve
 

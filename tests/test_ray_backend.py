@@ -13,7 +13,7 @@ ray = pytest.importorskip("ray")
 from cliport import backends  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
-from test_data_fakeenv import fake_env_factory  # noqa: E402,F401  (importable by the Ray workers too)
+from helpers import fake_env_factory  # noqa: E402,F401  (importable by the Ray workers too)
 
 
 @pytest.fixture(scope="module")
@@ -99,7 +99,7 @@ def test_the_cli_flags(tmp_path, capsys):
     from cliport.data.cli import demos_main
 
     assert demos_main(["--task", "fake-task", "--split", "val", "--n", "3", "--out", str(tmp_path), "--workers", "2",
-                       "--env-factory", "test_data_fakeenv:fake_env_factory", "--backend", "ray",
+                       "--env-factory", "helpers:fake_env_factory", "--backend", "ray",
                        "--no-progress"]) == 0
     assert '"episodes": 3' in capsys.readouterr().out
 

@@ -6,7 +6,7 @@ import pytest
 
 from cliport import show
 from cliport.policy import Action
-from test_train import TASK, TINY_CLIPORT, e2e_data, e2e_run
+from helpers import TASK, TINY_CLIPORT, e2e_data, e2e_run
 
 
 def test_affordance_figure_marks_the_argmax_and_the_best_rotation():

@@ -1,13 +1,9 @@
 """Training end to end on CPU at tiny scale: real presets, real simulator, real demos.
 
-The helpers at the top (``e2e_data``, ``e2e_run``) are shared with test_eval, test_show and
-test_ablate: they build one small dataset and one trained run per test session under pytest's
-base temporary folder, reusing them when they already exist (demo generation and training both
-resume).
+The shared dataset and trained run (``e2e_data``, ``e2e_run``) come from helpers.py.
 """
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import shutil
@@ -22,59 +18,7 @@ import torch
 
 from cliport import checkpoint as ckpt
 from cliport import train as tr
-
-TASK = "put-block-in-bowl-seen-colors"
-#: The cheapest real policy: the Transporter preset with 4 place rotations.
-TINY_TRANSPORTER = ["place.n_rotations=4"]
-#: CLIPort with random-init encoders (nothing to download) and 4 place rotations.
-TINY_CLIPORT = ["streams.semantic.vision.weights=null", "streams.semantic.text.weights=null",
-                "place.n_rotations=4"]
-N_EPISODES = {"train": 2, "val": 2, "test": 2}
-
-
-def _shared(base: Path) -> Path:
-    # Under pytest-xdist every worker has its own base folder; share the parent instead.
-    base = Path(base)
-    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
-
-
-@contextlib.contextmanager
-def _locked(base: Path):
-    """Serialise the set-up between xdist workers (POSIX file lock; no-op elsewhere)."""
-    try:
-        import fcntl
-    except ImportError:  # pragma: no cover - not POSIX
-        yield
-        return
-    with open(base / "cliport-e2e.lock", "w") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
-
-
-def e2e_data(base: Path) -> Path:
-    """A data root with 2 train, 2 val and 2 test episodes of TASK (generated once)."""
-    from cliport import data
-
-    base = _shared(base)
-    root = base / "cliport-e2e-data"
-    with _locked(base):
-        for split, n in N_EPISODES.items():
-            data.generate(TASK, split, n, root, progress=False)
-    return root
-
-
-def e2e_run(base: Path) -> Path:
-    """A transporter run trained 2 steps with checkpoints at steps 1 and 2 (trained once)."""
-    root = e2e_data(base)
-    base = _shared(base)
-    run = base / "cliport-e2e-run"
-    with _locked(base):
-        tr.train("transporter", TASK, 2, 2, run, overrides=TINY_TRANSPORTER, data_dir=root, seed=0,
-                 save_steps=[1, 2], progress=False)
-    return run
+from helpers import TASK, TINY_CLIPORT, TINY_TRANSPORTER, e2e_data, e2e_run
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,13 @@
-"""A small deterministic stand-in for a cliport.envs environment, used by the data tests.
+"""Helpers shared by several test modules (plain functions and constants; fixtures live in
+conftest.py). pytest puts this folder on ``sys.path``, so test modules ``import helpers``.
+
+End-to-end set-up (test_train, test_eval, test_show, test_ablate, test_learning): ``e2e_data``
+and ``e2e_run`` build one small dataset and one trained run per test session under pytest's base
+temporary folder, reusing them when they already exist (demo generation and training both
+resume).
+
+The fake environment (test_data_demos, test_data_dataset, test_ray_backend): a small deterministic
+stand-in for a cliport.envs environment.
 
 Scene ``seed`` has ``1 + seed % 3`` oracle actions. Seeds with ``seed % 5 == 4`` end with a
 total reward below the success threshold; seeds with ``seed % 7 == 6`` have an oracle that
@@ -7,16 +16,82 @@ gives up (returns None). Each scene draws one bright block whose pixel is the pi
 Two environment variables simulate trouble without changing the generation options (so a
 resumed run is the same command): ``FAKE_ENV_INTERRUPT_SEED`` raises KeyboardInterrupt (a
 kill) when that seed is reset, ``FAKE_ENV_STEP_DELAY`` sleeps that many seconds per step.
+
+This module stays light to import (no torch training stack at import time): the demo workers,
+spawned processes and Ray actors, import it to rebuild ``fake_env_factory``.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import time
+from pathlib import Path
 
 import numpy as np
 
 from cliport.geometry import BOUNDS, PIXEL_SIZE
+
+# ----------------------------------------------------------------------------- end to end
+
+TASK = "put-block-in-bowl-seen-colors"
+#: The cheapest real policy: the Transporter preset with 4 place rotations.
+TINY_TRANSPORTER = ["place.n_rotations=4"]
+#: CLIPort with random-init encoders (nothing to download) and 4 place rotations.
+TINY_CLIPORT = ["streams.semantic.vision.weights=null", "streams.semantic.text.weights=null",
+                "place.n_rotations=4"]
+N_EPISODES = {"train": 2, "val": 2, "test": 2}
+
+
+def _shared(base: Path) -> Path:
+    # Under pytest-xdist every worker has its own base folder; share the parent instead.
+    base = Path(base)
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
+@contextlib.contextmanager
+def _locked(base: Path):
+    """Serialise the set-up between xdist workers (POSIX file lock; no-op elsewhere)."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        yield
+        return
+    with open(base / "cliport-e2e.lock", "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def e2e_data(base: Path) -> Path:
+    """A data root with 2 train, 2 val and 2 test episodes of TASK (generated once)."""
+    from cliport import train  # noqa: F401  (first, before any simulator: see the torch._dynamo note in train.py)
+    from cliport import data
+
+    base = _shared(base)
+    root = base / "cliport-e2e-data"
+    with _locked(base):
+        for split, n in N_EPISODES.items():
+            data.generate(TASK, split, n, root, progress=False)
+    return root
+
+
+def e2e_run(base: Path) -> Path:
+    """A transporter run trained 2 steps with checkpoints at steps 1 and 2 (trained once)."""
+    from cliport import train as tr
+
+    root = e2e_data(base)
+    base = _shared(base)
+    run = base / "cliport-e2e-run"
+    with _locked(base):
+        tr.train("transporter", TASK, 2, 2, run, overrides=TINY_TRANSPORTER, data_dir=root, seed=0,
+                 save_steps=[1, 2], progress=False)
+    return run
+
+
+# ----------------------------------------------------------------------------- fake environment
 
 
 class FakeEnv:
