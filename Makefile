@@ -17,8 +17,9 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
-# The full suite, slow tests included (this is what CI runs).
+# The linter, then the full suite, slow tests included (this is what CI runs).
 test: $(STAMP)
+	$(PY) -m ruff check .
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
 # Everything but the tests marked slow.
