@@ -2,6 +2,7 @@
 reuse. Checked in a fresh interpreter, since it changes the process it runs in."""
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
@@ -25,7 +26,11 @@ print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 
 
 def _faults(mode: str) -> int:
-    out = subprocess.run([sys.executable, "-c", PROBE, mode], capture_output=True, text=True, check=True)
+    # numpy asks for transparent huge pages on large arrays where the kernel allows it; whether it
+    # gets them depends on the machine's memory state, and a 2 MiB page counts one fault for 512
+    # small ones. Without the request both runs count small pages, which is what is compared.
+    env = {**os.environ, "NUMPY_MADVISE_HUGEPAGE": "0"}
+    out = subprocess.run([sys.executable, "-c", PROBE, mode], capture_output=True, text=True, check=True, env=env)
     return int(out.stdout.strip().splitlines()[-1])
 
 
