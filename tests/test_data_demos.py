@@ -132,11 +132,11 @@ def test_resume_rejects_changed_options(tmp_path):
 
 
 def test_one_generator_per_folder(tmp_path):
-    from cliport.data.demos import _lock_folder
+    from cliport.data.demos import lock_folder
 
     folder = tmp_path / f"{TASK}-train"
     folder.mkdir()
-    held = _lock_folder(folder)
+    held = lock_folder(folder)
     try:
         with pytest.raises(GenerationError, match="another demo generation"):
             _gen(tmp_path, "train", 2)

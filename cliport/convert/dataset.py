@@ -69,6 +69,7 @@ from cliport.data.demos import (
     SUCCESS_REWARD,
     dataset_dir,
     episode_filename,
+    lock_folder,
     seed_index,
 )
 from cliport.data.episode import EpisodeError, Step, atomic_write_json, read_episode, to_json, write_episode
@@ -436,26 +437,14 @@ class _Output:
         if path.resolve() == source.resolve():
             raise ConversionError(f"{path}: the output folder is the source folder; pass another --out")
         (path / "episodes").mkdir(parents=True, exist_ok=True)
-        self._lock = self._take_lock()
+        self._lock = lock_folder(self.path, ConversionError,
+                                 "another conversion or demo generation is writing to this folder")
         try:
             self._check_manifest()
             self._clean()
         except BaseException:
             self._lock.close()
             raise
-
-    def _take_lock(self):
-        f = open(self.path / ".lock", "a+b")
-        try:
-            import fcntl
-        except ImportError:  # pragma: no cover - no advisory locks on this platform
-            return f
-        try:
-            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            f.close()
-            raise ConversionError(f"{self.path}: another conversion or demo generation is writing to this folder") from None
-        return f
 
     def _check_manifest(self) -> None:
         mpath = self.path / MANIFEST

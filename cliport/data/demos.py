@@ -394,9 +394,11 @@ def _read_failures(path: Path) -> dict[int, dict]:
     return out
 
 
-def _lock_folder(path: Path):
+def lock_folder(path: Path, error: type[Exception] | None = None,
+                message: str = "another demo generation is writing to this folder"):
     """Hold an exclusive lock on ``path/.lock`` for the life of the returned file object; the
-    operating system releases it when the process ends, so a killed run never blocks a resume."""
+    operating system releases it when the process ends, so a killed run never blocks a resume.
+    A folder locked by another process raises ``error`` (default ``GenerationError``) naming it."""
     f = open(path / ".lock", "a+b")
     try:
         import fcntl
@@ -406,7 +408,7 @@ def _lock_folder(path: Path):
         fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
         f.close()
-        raise GenerationError(f"{path}: another demo generation is writing to this folder") from None
+        raise (error or GenerationError)(f"{path}: {message}") from None
     return f
 
 
@@ -415,7 +417,7 @@ class _Folder:
         self.path, self.task, self.split = path, task, split
         self.episodes_dir = path / "episodes"
         self.episodes_dir.mkdir(parents=True, exist_ok=True)
-        self._lock = _lock_folder(path)
+        self._lock = lock_folder(path)
         try:
             self._scan(path, task, split)
         except BaseException:
