@@ -16,7 +16,7 @@ changes during an episode for the ``-seq`` tasks. Keyword arguments of ``gymnasi
 (``truncated``) at the task's own step limit; ``max_episode_steps`` adds gymnasium's
 ``TimeLimit``. Actions are ``{"pick", "place"}``, each ``[x, y, z, yaw]`` scaled to ``[-1, 1]``
 over the workspace and yaw range (gymnasium's convention; :meth:`CliportGymEnv.to_world` and
-:meth:`CliportGymEnv.from_world` convert, and ``oracle_action()`` answers in the scaled form). ``render()`` returns the front camera's RGB frame, so ``RecordVideo`` works.
+:meth:`CliportGymEnv.from_world` convert, and ``oracle_action()`` answers in the scaled form). ``render()`` returns the front camera's RGB frame, so ``RecordVideo`` works (it needs ``moviepy``, which the test extra installs).
 :class:`InstructionObservation` adds the same key to an environment built with
 :func:`cliport.envs.make`.
 """
