@@ -5,7 +5,8 @@ checkpoint steps, exact resume, TensorBoard + ``metrics.jsonl`` logging, optiona
 autocast, and data-parallel training over ``torchrun`` processes.
 
 Data sampling is a pure function of ``(seed, step, sample index)``: sample ``j`` of the global
-batch at step ``t`` is drawn with ``numpy.random.default_rng([seed, t, j])``. Resuming therefore
+batch at step ``t`` is the dataset's drawn sample ``j`` of pass ``t``
+(``cliport.data.sample_rng(seed, t, j)``, the datasets' own rule). Resuming therefore
 needs only the step counter, and with ``W`` processes rank ``r`` draws samples
 ``j = r*B .. r*B+B-1`` of the global batch of ``W*B``, so ``W`` processes at batch ``B`` see
 exactly the samples of one process at batch ``W*B``.
@@ -34,7 +35,7 @@ try:
 except Exception:  # pragma: no cover - builds without dynamo
     pass
 
-__all__ = ["SAVE_STEPS", "save_steps_for", "train", "main", "TrainResult", "sample_seeds"]
+__all__ = ["SAVE_STEPS", "save_steps_for", "train", "main", "TrainResult", "sample_indices"]
 
 #: The original's checkpoint steps (REFERENCE D.2); truncated to the run's length.
 SAVE_STEPS = (1000, 2000, 3000, 4000, 5000, 7000, 10000, 20000, 40000, 80000, 120000, 160000,
@@ -51,10 +52,12 @@ def save_steps_for(steps: int, given: Sequence[int] | None = None) -> list[int]:
     return out
 
 
-def sample_seeds(seed: int, step: int, global_batch: int, rank: int = 0, world: int = 1) -> list[list[int]]:
-    """Seed words for this rank's samples of step ``step`` (1-based)."""
+def sample_indices(global_batch: int, rank: int = 0, world: int = 1) -> range:
+    """This rank's positions in every step's global batch: sample ``j`` of step ``s`` is the
+    dataset's drawn sample ``j`` of pass ``s`` (``TrainSampler.step_batch``), so the ranks'
+    batches together are the one-process batch of ``global_batch``."""
     per_rank = global_batch // world
-    return [[int(seed), int(step), j] for j in range(rank * per_rank, (rank + 1) * per_rank)]
+    return range(rank * per_rank, (rank + 1) * per_rank)
 
 
 # ----------------------------------------------------------------------------- distributed
@@ -179,16 +182,14 @@ def check_memory(params: Sequence[torch.nn.Parameter], available: int | None = N
 class _Batches:
     """Yields the collated batch of each step, optionally with worker processes."""
 
-    def __init__(self, sampler, seed: int, global_batch: int, dist_info: _Dist, workers: int):
+    def __init__(self, sampler, global_batch: int, dist_info: _Dist, workers: int):
         self.sampler = sampler
-        self.seed = seed
         self.global_batch = global_batch
         self.dist = dist_info
         self.workers = workers
 
     def get(self, step: int) -> dict:
-        seeds = sample_seeds(self.seed, step, self.global_batch, self.dist.rank, self.dist.world)
-        return self.sampler.batch(seeds)
+        return self.sampler.step_batch(step, sample_indices(self.global_batch, self.dist.rank, self.dist.world))
 
     def iterate(self, first_step: int, last_step: int):
         if self.workers <= 0:
@@ -325,7 +326,8 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
 
     ``batch_size`` is per process; with ``torchrun`` the global batch is ``world * batch_size``.
     The run resumes from ``out/checkpoints/last`` if present. ``sampler`` replaces the
-    ``cliport.data`` sampler (an object with ``batch(seed_words) -> batch dict``).
+    ``cliport.data`` sampler (an object with ``step_batch(step, indices) -> batch dict``, see
+    :class:`cliport.data.TrainSampler`).
     ``resume_every`` writes a rolling resume checkpoint (``RUN/resume/``, not evaluated) every
     that many steps, so an interrupted run loses at most that much work (None: off).
     ``stop_after`` stops (after checkpointing) at that step, to simulate an interruption.
@@ -433,7 +435,7 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
 
     if sampler is None:
         sampler = open_training_data(task, demos, data_dir, seed, getattr(policy, "goal_kind", "language"))
-    batches = _Batches(sampler, seed, global_batch, dist_info, workers)
+    batches = _Batches(sampler, global_batch, dist_info, workers)
     logger = _Logger(run_dir, resume_step, enabled=dist_info.main)
     last_step = steps if stop_after is None else min(steps, stop_after)
     bar = None

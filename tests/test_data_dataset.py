@@ -18,7 +18,8 @@ from cliport.data.multitask import (
     attr_train_task,
     group_tasks,
 )
-from cliport.data.sampler import TrainSampler, read_episode_by_seed, seeds, split_dir
+from cliport.data.demos import dataset_dir
+from cliport.data.sampler import TrainSampler, read_episode_by_seed, seeds
 
 sys.path.insert(0, str(Path(__file__).parent))
 from helpers import fake_env_factory  # noqa: E402
@@ -33,7 +34,7 @@ def root(tmp_path_factory):
 
 
 def _ds(root, task="task-a", **kw):
-    return DemoDataset(split_dir(root, task, "train"), **kw)
+    return DemoDataset(dataset_dir(root, task, "train"), **kw)
 
 
 @pytest.mark.parametrize("batch_size", [1, 3, 8])
@@ -198,16 +199,27 @@ def test_from_group_builds_every_task_and_attr_weight(tmp_path):
     with pytest.raises(EpisodeError, match="manifest"):
         MultiTaskDataset.from_group(tmp_path, g, "val", n_demos=1)
     sampler = TrainSampler(g, n_demos=2, root=tmp_path, seed=0)
-    b = sampler.batch([[0, 1, j] for j in range(3)])
+    b = sampler.step_batch(1, range(3))
     assert b["image"].shape == (3, 6, 320, 160)
+    sampler.dataset.set_epoch(1)  # the trainer's step is the group dataset's pass
+    torch.testing.assert_close(b["image"], collate_batch([sampler.dataset[j] for j in range(3)])["image"])
 
 
 def test_train_sampler_is_stateless_and_matches_contract(root):
     s = TrainSampler("task-a", n_demos=4, root=root, seed=0)
-    words = [[0, 5, j] for j in range(4)]
-    a, b = s.batch(words), TrainSampler("task-a", n_demos=4, root=root, seed=0).batch(words)
+    a, b = s.step_batch(5, range(4)), TrainSampler("task-a", n_demos=4, root=root, seed=0).step_batch(5, range(4))
     torch.testing.assert_close(a["image"], b["image"])
     assert a["goal"] == b["goal"] and a["pick"].shape == (4, 2)
+    # One seeding rule: sample j of step 5 is the DemoDataset's sample j of pass 5, whatever the
+    # dataset's own epoch is, and another step draws other samples.
+    ds = _ds(root, n_demos=4, augment=True)
+    ds.set_epoch(5)
+    same = collate_batch([ds[j] for j in range(4)])
+    torch.testing.assert_close(a["image"], same["image"])
+    assert a["goal"] == same["goal"] and torch.equal(a["pick"], same["pick"]) and torch.equal(a["place"], same["place"])
+    ds.set_epoch(0)
+    torch.testing.assert_close(collate_batch([ds.item(5, j) for j in range(4)])["image"], a["image"])
+    assert not torch.equal(s.step_batch(6, range(4))["image"], a["image"])
     assert seeds(root, "task-a", "train") == _ds(root).seeds
     with pytest.raises(FileNotFoundError):
         seeds(root, "task-z", "train")

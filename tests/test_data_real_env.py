@@ -1,9 +1,11 @@
 """Demo generation against the real simulator (cliport.envs)."""
 import numpy as np
 import pytest
+import torch
 
 pytest.importorskip("pybullet")
 
+from cliport import train  # noqa: E402  (before any simulator: see the torch._dynamo note in train.py)
 from cliport.data.dataset import DemoDataset, make_loader  # noqa: E402
 from cliport.data.demos import generate  # noqa: E402
 from cliport.data.episode import read_episode  # noqa: E402
@@ -47,5 +49,13 @@ def test_real_env_demos_fields_and_training_batch(tmp_path):
         env.close()
     per_step = m["episodes"][0]["bytes"] / ep.n_steps
     assert per_step < 300_000
-    batch = next(iter(make_loader(DemoDataset(rep.path, augment=True, length=4), 4)))
+    # The batch the trainer draws (its sampler, step 1, a global batch of 4), and the same samples
+    # through a DataLoader over the DemoDataset at pass 1: one seeding rule, one path.
+    batch = train.open_training_data(TASK, 2, tmp_path, seed=0, goal="language").step_batch(1, train.sample_indices(4))
     assert batch["image"].shape == (4, 6, 320, 160) and len(batch["goal"]) == 4
+    assert all(g.startswith("put the ") for g in batch["goal"])
+    ds = DemoDataset(rep.path, n_demos=2, augment=True, length=4)
+    ds.set_epoch(1)
+    loaded = next(iter(make_loader(ds, 4)))
+    assert torch.equal(loaded["image"], batch["image"]) and loaded["goal"] == batch["goal"]
+    assert torch.equal(loaded["pick"], batch["pick"]) and torch.equal(loaded["place"], batch["place"])

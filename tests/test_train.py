@@ -44,11 +44,10 @@ def test_save_steps_are_the_papers_truncated_plus_the_last():
 
 
 def test_ranks_split_the_global_batch_of_one_process():
-    one = tr.sample_seeds(7, 3, 4)
-    two = tr.sample_seeds(7, 3, 4, rank=0, world=2) + tr.sample_seeds(7, 3, 4, rank=1, world=2)
-    assert one == two
-    assert len({tuple(s) for s in one}) == 4
-    assert tr.sample_seeds(7, 4, 4) != one  # every step draws fresh samples
+    one = list(tr.sample_indices(4))
+    two = list(tr.sample_indices(4, rank=0, world=2)) + list(tr.sample_indices(4, rank=1, world=2))
+    assert one == two == [0, 1, 2, 3]
+    assert list(tr.sample_indices(6, rank=2, world=3)) == [4, 5]
 
 
 def test_optimizer_state_round_trips_through_safetensors_and_json():

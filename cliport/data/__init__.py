@@ -10,12 +10,12 @@ import importlib
 _EXPORTS = {
     "augment": ["AugmentConfig", "sample_transform", "transform_pixel", "warp"],
     "cache": ["EpisodeCache"],
-    "dataset": ["DemoDataset", "collate_batch", "make_loader", "sample_from_episode"],
+    "dataset": ["DemoDataset", "collate_batch", "make_loader", "sample_from_episode", "sample_rng"],
     "demos": ["GenerationError", "GenerationReport", "dataset_dir", "generate", "run_episode", "split_seed"],
     "episode": ["Episode", "EpisodeError", "Step", "read_episode", "read_episode_meta", "write_episode"],
     "manifest": ["dataset_info", "load_manifest", "verify_dataset"],
     "multitask": ["GROUPS", "MultiTaskDataset", "attr_train_task", "group_tasks", "is_group"],
-    "sampler": ["TrainSampler", "read_episode_by_seed", "seeds", "split_dir"],
+    "sampler": ["TrainSampler", "read_episode_by_seed", "seeds"],
 }
 _WHERE = {name: module for module, names in _EXPORTS.items() for name in names}
 __all__ = sorted(_WHERE)

@@ -29,11 +29,19 @@ from cliport.data.episode import Episode, EpisodeError, read_episode
 from cliport.data.manifest import load_manifest
 from cliport.geometry import IMAGE_SHAPE, policy_image
 
-__all__ = ["DemoDataset", "collate_batch", "make_loader", "sample_from_episode", "DEFAULT_CACHE_BYTES", "TASK_COMPLETED"]
+__all__ = ["DemoDataset", "collate_batch", "make_loader", "sample_from_episode", "sample_rng", "DEFAULT_CACHE_BYTES",
+           "TASK_COMPLETED"]
 
 DEFAULT_CACHE_BYTES = 2 << 30
 TASK_COMPLETED = "task completed."
 GOALS = ("language", "image", "none")
+
+
+def sample_rng(seed: int, epoch: int, index: int) -> np.random.Generator:
+    """The generator of every draw of sample ``index`` in pass ``epoch``: the one seeding rule of
+    the datasets and of the trainer (whose pass is its step, and whose index is the sample's
+    position in the step's global batch)."""
+    return np.random.default_rng([int(seed), int(epoch), int(index)])
 
 
 def _image_array(ep: Episode, t: int) -> np.ndarray:
@@ -198,7 +206,12 @@ class DemoDataset(Dataset):
 
     # -- sampling -----------------------------------------------------------------------------
     def rng_for(self, idx: int) -> np.random.Generator:
-        return np.random.default_rng([self.seed, self.epoch, int(idx)])
+        return sample_rng(self.seed, self.epoch, idx)
+
+    def item(self, epoch: int, idx: int) -> dict[str, Any]:
+        """Drawn sample ``idx`` of pass ``epoch`` (what ``set_epoch(epoch)`` then ``[idx]`` gives for
+        a drawing dataset), without changing the dataset's epoch; any ``idx >= 0``."""
+        return self.sample(sample_rng(self.seed, epoch, idx))
 
     def draw(self, rng: np.random.Generator) -> tuple[int, int]:
         """A uniform episode, then a uniform action step of it."""

@@ -18,7 +18,7 @@ import numpy as np
 from torch.utils.data import Dataset
 
 from cliport.data.cache import EpisodeCache
-from cliport.data.dataset import DEFAULT_CACHE_BYTES, DemoDataset
+from cliport.data.dataset import DEFAULT_CACHE_BYTES, DemoDataset, sample_rng
 from cliport.data.demos import dataset_dir
 
 __all__ = [
@@ -295,7 +295,12 @@ class MultiTaskDataset(Dataset):
     def __getitem__(self, idx: int) -> dict[str, Any]:
         if not 0 <= idx < self.length:
             raise IndexError(f"index {idx} out of range for a dataset of length {self.length}")
-        return self.sample(np.random.default_rng([self.seed, self.epoch, int(idx)]))
+        return self.item(self.epoch, idx)
+
+    def item(self, epoch: int, idx: int) -> dict[str, Any]:
+        """Sample ``idx`` of pass ``epoch`` without changing the dataset's epoch (see
+        :meth:`DemoDataset.item`)."""
+        return self.sample(sample_rng(self.seed, epoch, idx))
 
     def draw(self, rng: np.random.Generator) -> tuple[int, int, int]:
         """(task index, episode index, action step): a task drawn from ``probabilities``, then

@@ -2,10 +2,8 @@
 from __future__ import annotations
 
 import os
-from pathlib import Path
 from typing import Any, Sequence
 
-import numpy as np
 
 from cliport.data.dataset import DEFAULT_CACHE_BYTES, DemoDataset, collate_batch
 from cliport.data.demos import dataset_dir, episode_filename
@@ -13,12 +11,7 @@ from cliport.data.episode import Episode, EpisodeError, read_episode
 from cliport.data.manifest import load_manifest
 from cliport.data.multitask import MultiTaskDataset, is_group
 
-__all__ = ["TrainSampler", "split_dir", "seeds", "read_episode_by_seed"]
-
-
-def split_dir(root: str | os.PathLike, task: str, split: str) -> Path:
-    """The dataset folder of ``task``'s ``split`` under the data root ``root``."""
-    return dataset_dir(root, task, split)
+__all__ = ["TrainSampler", "seeds", "read_episode_by_seed"]
 
 
 def seeds(root: str | os.PathLike, task: str, split: str) -> list[int]:
@@ -27,7 +20,7 @@ def seeds(root: str | os.PathLike, task: str, split: str) -> list[int]:
     Raises ``FileNotFoundError`` if the folder or its manifest does not exist, and
     :class:`EpisodeError` (a ``ValueError``) if the manifest is malformed.
     """
-    folder = split_dir(root, task, split)
+    folder = dataset_dir(root, task, split)
     if not (folder / "manifest.json").is_file():
         raise FileNotFoundError(f"{folder}: no dataset here (generate it with `cliport demos`)")
     return [int(s) for s in load_manifest(folder)["seeds"]]
@@ -35,16 +28,18 @@ def seeds(root: str | os.PathLike, task: str, split: str) -> list[int]:
 
 def read_episode_by_seed(root: str | os.PathLike, task: str, split: str, seed: int) -> Episode:
     """The stored episode of scene ``seed``."""
-    folder = split_dir(root, task, split)
+    folder = dataset_dir(root, task, split)
     if int(seed) not in seeds(root, task, split):
         raise EpisodeError(folder / "manifest.json", f"no episode with seed {seed} in this dataset")
     return read_episode(folder / "episodes" / episode_filename(int(seed)), cameras=False)
 
 
 class TrainSampler:
-    """Stateless training batches: sample j of a batch is drawn from
-    ``numpy.random.default_rng(seed_words[j])`` alone, so a batch depends only on its seed
-    words (not on workers, ranks or what was drawn before).
+    """Stateless training batches over a :class:`DemoDataset` (or a multi-task group's datasets):
+    sample ``j`` of training step ``s`` is the dataset's own drawn sample ``j`` of pass ``s``
+    (``dataset.item(s, j)``, the same as ``dataset.set_epoch(s); dataset[j]``), seeded by
+    :func:`~cliport.data.dataset.sample_rng` alone, so a batch depends only on the seed, the step
+    and the indices (not on workers, ranks or what was drawn before).
 
     ``task`` is a task name (folder ``<root>/<task>-<split>``) or a multi-task group
     (``multi-...``, see :mod:`cliport.data.multitask`). ``augment`` is the SE(2) setting for all
@@ -79,12 +74,9 @@ class TrainSampler:
                 if unknown:
                     raise ValueError(f"augment_per_task: task(s) {sorted(unknown)} are not {task!r}")
                 augment = augment_per_task.get(task, augment)
-            self.dataset = DemoDataset(split_dir(root, task, split), n_demos=n_demos, subset_seed=subset_seed,
+            self.dataset = DemoDataset(dataset_dir(root, task, split), n_demos=n_demos, subset_seed=subset_seed,
                                        goal=goal, augment=augment, seed=seed, cache_bytes=cache_bytes)
 
-    def sample(self, seed_words: Sequence[int] | int) -> dict[str, Any]:
-        return self.dataset.sample(np.random.default_rng(seed_words))
-
-    def batch(self, seed_words: Sequence[Sequence[int]]) -> dict[str, Any]:
-        """One sample per seed word list, collated (``image`` [B, 6, 320, 160], ...)."""
-        return collate_batch([self.sample(list(w)) for w in seed_words])
+    def step_batch(self, step: int, indices: Sequence[int]) -> dict[str, Any]:
+        """Samples ``indices`` of training step ``step``, collated (``image`` [B, 6, 320, 160], ...)."""
+        return collate_batch([self.dataset.item(step, j) for j in indices])
