@@ -58,7 +58,7 @@ def split_seeds(data_dir: str | os.PathLike, task: str, split: str, n: int) -> l
 
     seeds = [int(s) for s in data.seeds(data_dir, task, split)]
     if len(seeds) < n:
-        where = data.split_dir(data_dir, task, split)
+        where = data.dataset_dir(data_dir, task, split)
         raise ValueError(f"{where}: the {split} split of {task} has {len(seeds)} stored episodes, "
                          f"{n} were requested (generate more with `cliport demos`)")
     return seeds[:n]
@@ -74,7 +74,7 @@ def dataset_renderer(data_dir: str | os.PathLike, task: str, split: str) -> str:
 
     found = {}
     for s in dict.fromkeys(("train", split)):
-        folder = data.split_dir(data_dir, task, s)
+        folder = data.dataset_dir(data_dir, task, s)
         if (folder / "manifest.json").is_file():
             found[s] = (folder / "manifest.json", data.load_manifest(folder).get("renderer"))
     recorded = {r for _, r in found.values() if r is not None}
