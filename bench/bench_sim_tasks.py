@@ -10,11 +10,12 @@ inside tests.
     python bench/bench_sim_tasks.py --tasks align-rope --episodes 10
     python bench/bench_sim_tasks.py --tasks separating-piles-unseen-colors --mode test --seed0 100
     python bench/bench_sim_tasks.py --tasks align-rope --task-options '{"primitive_options": {"height": 0.02, "speed": 0.001}}'
-    python bench/bench_sim_tasks.py --tasks packing-boxes-pairs-seen-colors --no-contact-hold
+    python bench/bench_sim_tasks.py --tasks block-insertion --contact-hold on --renderer tiny
 
 ``--task-options`` (JSON) replaces task options, e.g. a task's eased ``primitive_options``, to
-measure the oracle without them; ``--no-contact-hold`` keeps commanding the motion's next
-target after a descent touches something (the original pressed on) instead of holding the arm.
+measure the oracle without them. The physics options of ``CliportEnv`` (default: the
+environment's own): ``--contact-hold on`` holds the arm where a descent touches something,
+``off`` leaves the motors on the descent's next target (the original pressed on).
 """
 from __future__ import annotations
 
@@ -65,33 +66,31 @@ def main(argv=None) -> int:
     parser.add_argument("--seed0", type=int, default=0)
     parser.add_argument("--renderer", default="auto", choices=("auto", "egl", "tiny"))
     parser.add_argument("--task-options", default=None, help="JSON object of task options")
-    parser.add_argument("--no-contact-hold", action="store_true",
-                        help="do not hold the arm where a descent touches something")
+    parser.add_argument("--contact-hold", choices=("on", "off"), default=None,
+                        help="hold the arm where a descent touches something (default: the environment's)")
     args = parser.parse_args(argv)
     task_options = json.loads(args.task_options) if args.task_options else None
+    physics = {}
+    if args.contact_hold is not None:
+        physics["contact_hold"] = args.contact_hold == "on"
 
     from cliport import envs
 
-    if args.no_contact_hold:
-        from cliport.envs.robot import UR5
-
-        UR5.hold = lambda self: None
-
     for task in args.tasks:
         mode = args.mode or ("test" if task.endswith("unseen-colors") else "train")
-        env = envs.make(task, mode, renderer=args.renderer, task_options=task_options)
+        env = envs.make(task, mode, renderer=args.renderer, task_options=task_options, **physics)
         rows = []
         for k in range(args.episodes):
             row = run_episode(env, args.seed0 + k)
             rows.append(row)
             print(json.dumps({"task": task, "mode": mode, "renderer": env.renderer, "task_options": task_options,
-                              "contact_hold": not args.no_contact_hold, **row}), flush=True)
+                              "physics": env.physics, **row}), flush=True)
         env.close()
         total_s = sum(r["episode_s"] for r in rows)
         n_steps = sum(r["steps"] for r in rows)
         print(json.dumps({
             "summary": task, "mode": mode, "renderer": rows and env.renderer, "cpu": cpu_name(),
-            "task_options": task_options, "contact_hold": not args.no_contact_hold,
+            "task_options": task_options, "physics": env.physics,
             "episodes": len(rows), "successes": sum(r["success"] for r in rows),
             "mean_score": round(sum(r["score"] for r in rows) / max(len(rows), 1), 4),
             "mean_steps": round(n_steps / max(len(rows), 1), 2),

@@ -85,19 +85,27 @@ class CliportEnv(gym.Env):
     task's physics rate; ``settle_steps`` caps the steps waiting for objects to come to rest
     after an action; ``max_reset_attempts`` bounds scene rebuilds; ``task_options`` are passed
     to the task's constructor.
+
+    Physics options (recorded in ``info["physics"]``, and so with every dataset):
+    ``contact_hold`` True commands the arm's current joint angles when a descent touches
+    something; False (the original) leaves the motors on the descent's next target until the
+    next motion.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
 
     def __init__(self, task: str | type[Task], mode: str = "train", *, render_mode: str | None = "rgb_array",
                  renderer: str = "auto", record_cameras: bool = False, hz: int | None = None,
-                 settle_steps: int = 2400, max_reset_attempts: int = 10, task_options: dict | None = None):
+                 settle_steps: int = 2400, max_reset_attempts: int = 10, task_options: dict | None = None,
+                 contact_hold: bool = True):
         from .tasks import get_task
 
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be 'rgb_array' or None, got {render_mode!r}")
         if renderer not in RENDERERS:
             raise ValueError(f"renderer must be one of {RENDERERS}, got {renderer!r}")
+        if not isinstance(contact_hold, (bool, np.bool_)):
+            raise TypeError(f"contact_hold must be True or False, got {contact_hold!r}")
         if isinstance(task, str):
             self.task_id = task
             self._task_cls, base_options = get_task(task)
@@ -114,6 +122,7 @@ class CliportEnv(gym.Env):
         self.hz = int(hz or self.task.hz)
         self.settle_steps = int(settle_steps)
         self.max_reset_attempts = int(max_reset_attempts)
+        self.contact_hold = bool(contact_hold)
         rows, cols = IMAGE_SHAPE
         self.observation_space = spaces.Dict(
             {
@@ -150,6 +159,11 @@ class CliportEnv(gym.Env):
         self._sources: dict[int, tuple[str, float]] = {}
         self._failure = None
         self._closed = False
+
+    @property
+    def physics(self) -> dict[str, Any]:
+        """The physics options this environment simulates with (recorded with datasets)."""
+        return {"contact_hold": self.contact_hold}
 
     # -- set-up -------------------------------------------------------------------------------
 
@@ -371,6 +385,7 @@ class CliportEnv(gym.Env):
             "score": float(self.task.score),
             "success": bool(self.task.score > 0.99),
             "renderer": self.renderer,
+            "physics": self.physics,
             "max_steps": int(self.task.max_steps),
             "steps": int(self.steps),
             "sim_steps": int(self.sim_steps),

@@ -2,7 +2,9 @@
 pushing with a spatula (E.5). Every limit counts simulation steps.
 
 A primitive is called as ``primitive(env, pose0, pose1) -> MotionResult`` with world poses
-``(position, quaternion xyzw)``; ``env`` provides ``robot``, ``ee`` and ``sim_step``.
+``(position, quaternion xyzw)``; ``env`` provides ``robot``, ``ee``, ``sim_step`` and
+``contact_hold`` (whether a descent stopped by contact commands the arm's current joint angles,
+or, as the original, leaves the motors on the descent's next target until the next motion).
 """
 from __future__ import annotations
 
@@ -73,11 +75,12 @@ class PickPlace:
         """
         robot, ee = env.robot, env.ee
         contact = ee.detect_contact
+        hold = bool(env.contact_hold)
         total = 0
         near = offset(target, self.margin + self._held_extent(env))
         if start[0][2] - near[0][2] > 1e-4:
             res = robot.move_line(start, near, step_length=self.fast_step, ik_every=2, stop=contact,
-                                  step=env.sim_step, max_steps=self.max_steps)
+                                  step=env.sim_step, max_steps=self.max_steps, hold=hold)
             total += res.steps
             if not res.ok:
                 return res
@@ -85,7 +88,7 @@ class PickPlace:
                 return res
             start = near
         res = robot.move_line(start, _down_to_floor(start), step_length=self.descent_step, ik_every=2, stop=contact,
-                              step=env.sim_step, max_steps=self.max_steps)
+                              step=env.sim_step, max_steps=self.max_steps, hold=hold)
         res.steps += total
         if res.ok and not res.stopped:
             return MotionResult(False, "descended to the floor without touching anything", res.steps)

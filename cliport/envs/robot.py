@@ -132,6 +132,8 @@ class UR5:
             raise ValueError(f"{urdf_path}: expected 6 revolute joints, found {len(self.joints)}")
         self.tip = self.links["tip"]
         self.max_force = max_force
+        #: the joint targets last sent to the position motors (what the arm is driven toward)
+        self.command: np.ndarray = HOME_JOINTS.copy()
         self.reset_home()
 
     # -- state -----------------------------------------------------------------------------
@@ -139,8 +141,13 @@ class UR5:
     def reset_home(self) -> None:
         for j, q in zip(self.joints, HOME_JOINTS):
             self.p.resetJointState(self.id, j, float(q))
+        self.drive(HOME_JOINTS)
+
+    def drive(self, joints) -> None:
+        """Command the position motors toward ``joints`` (kept in ``command``)."""
+        self.command = np.array(joints, dtype=np.float64)
         self.p.setJointMotorControlArray(
-            self.id, self.joints, self.p.POSITION_CONTROL, targetPositions=list(HOME_JOINTS),
+            self.id, self.joints, self.p.POSITION_CONTROL, targetPositions=list(self.command),
             forces=[self.max_force] * 6, positionGains=[1.0] * 6,
         )
 
@@ -176,10 +183,12 @@ class UR5:
     # -- motions -----------------------------------------------------------------------------
 
     def movej(self, target, *, speed: float = 0.01, tolerance: float = 2e-3, max_steps: int = 2000,
-              stop=None, step=None) -> MotionResult:
+              stop=None, step=None, hold: bool = False) -> MotionResult:
         """Move the joints toward ``target`` by at most ``speed`` (norm) per simulation step.
 
         ``stop()`` is checked after every step; a true value ends the motion early (``stopped``).
+        There the motors keep their last command, the motion's next target (the original pressed
+        on so), unless ``hold``: then they are commanded the current joint angles (``hold()``).
         ``step()`` advances the simulation one step (the environment's, so it can count steps).
         """
         step = step or self.p.stepSimulation
@@ -190,34 +199,29 @@ class UR5:
             dist = float(np.linalg.norm(diff))
             if np.all(np.abs(diff) < tolerance):
                 return MotionResult(True, steps=n - 1)
-            command = target if dist <= speed else current + diff * (speed / dist)
-            self.p.setJointMotorControlArray(
-                self.id, self.joints, self.p.POSITION_CONTROL, targetPositions=list(command),
-                forces=[self.max_force] * 6, positionGains=[1.0] * 6,
-            )
+            self.drive(target if dist <= speed else current + diff * (speed / dist))
             step()
             if stop is not None and stop():
-                self.hold()
+                if hold:
+                    self.hold()
                 return MotionResult(True, steps=n, stopped=True)
         return MotionResult(False, f"joint motion did not converge within {max_steps} simulation steps", max_steps)
 
     def hold(self) -> None:
         """Command the current joint angles, so the arm stops where it is (for example on
         contact, instead of pressing on toward a target below the surface)."""
-        self.p.setJointMotorControlArray(
-            self.id, self.joints, self.p.POSITION_CONTROL, targetPositions=list(self.joint_positions()),
-            forces=[self.max_force] * 6, positionGains=[1.0] * 6,
-        )
+        self.drive(self.joint_positions())
 
     def movep(self, pose, **kwargs) -> MotionResult:
         """IK to ``pose`` then ``movej``."""
         return self.movej(self.solve_ik(pose), **kwargs)
 
     def move_line(self, start, end, *, step_length: float = 0.002, ik_every: int = 1, speed: float = 0.01,
-                  stop=None, step=None, max_steps: int = 4000) -> MotionResult:
+                  stop=None, step=None, max_steps: int = 4000, hold: bool = False) -> MotionResult:
         """Move the tip along the straight segment ``start -> end`` (poses; the orientation of
         ``end`` is kept) at ``step_length`` metres per simulation step, solving IK for the moving
-        target every ``ik_every`` steps, then settle on ``end`` with ``movej``."""
+        target every ``ik_every`` steps, then settle on ``end`` with ``movej``. ``stop`` and
+        ``hold`` as in ``movej``."""
         step = step or self.p.stepSimulation
         p0, p1 = np.asarray(start[0], dtype=np.float64), np.asarray(end[0], dtype=np.float64)
         n = int(math.ceil(np.linalg.norm(p1 - p0) / max(step_length, 1e-6)))
@@ -228,14 +232,13 @@ class UR5:
             if command is None or k % ik_every == 0 or k == n:
                 seed = self.joint_positions() if command is None else command  # continue from where the arm is
                 command = self.solve_ik((p0 + (p1 - p0) * (k / n), end[1]), seed=seed)
-            self.p.setJointMotorControlArray(
-                self.id, self.joints, self.p.POSITION_CONTROL, targetPositions=list(command),
-                forces=[self.max_force] * 6, positionGains=[1.0] * 6,
-            )
+            self.drive(command)
             step()
             if stop is not None and stop():
-                self.hold()
+                if hold:
+                    self.hold()
                 return MotionResult(True, steps=k, stopped=True)
-        res = self.movej(self.solve_ik(end), speed=speed, max_steps=max(1, max_steps - n), stop=stop, step=step)
+        res = self.movej(self.solve_ik(end), speed=speed, max_steps=max(1, max_steps - n), stop=stop, step=step,
+                         hold=hold)
         res.steps += n
         return res
