@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from cliport._version import __version__
 from cliport.build import create_policy, list_components, validate
+from cliport.errors import CliportError
 from cliport.registry import (
     DERIVED,
     FCNS,
@@ -21,8 +22,11 @@ from cliport.registry import (
     TEXT_ENCODERS,
     VISION_ENCODERS,
     Child,
+    MultipleOf,
+    Range,
     Registry,
     SpecError,
+    join_path,
     registries,
 )
 from cliport.saving import load, save
@@ -30,7 +34,8 @@ from cliport.specs import apply_overrides, dump_spec, list_presets, load_spec
 
 __all__ = [
     "load_spec", "validate", "create_policy", "save", "load", "list_presets", "list_components",
-    "apply_overrides", "dump_spec", "SpecError", "Registry", "Child", "DERIVED", "registries",
+    "apply_overrides", "dump_spec", "CliportError", "SpecError", "Registry", "Child", "DERIVED", "Range", "MultipleOf",
+    "join_path", "registries",
     "VISION_ENCODERS", "TEXT_ENCODERS", "STREAMS", "FCNS", "FUSIONS", "HEADS", "POLICIES",
     "save_pretrained", "from_pretrained", "push_to_hub", "__version__",
 ]

@@ -26,17 +26,19 @@ import threading
 from collections import deque
 from typing import Any, Callable
 
+from cliport.errors import CliportError
+
 __all__ = ["BACKENDS", "executor", "RayExecutor", "WorkerLost", "BackendUnavailable", "add_arguments",
            "watches_parent"]
 
 BACKENDS = ("local", "ray")
 
 
-class BackendUnavailable(RuntimeError):
+class BackendUnavailable(CliportError, RuntimeError):
     """The backend's package is not installed or the cluster cannot be reached."""
 
 
-class WorkerLost(RuntimeError):
+class WorkerLost(CliportError, RuntimeError):
     """A task's worker died more often than the retry budget allows."""
 
 

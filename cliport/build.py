@@ -34,8 +34,8 @@ def create_policy(spec: Mapping[str, Any] | str, overrides=None):
         spec = load_spec(spec, overrides)
     elif overrides:
         spec = apply_overrides(dict(spec), overrides)
-    resolved = validate(spec)
-    return POLICIES.build(resolved)
+    _register_builtins()
+    return POLICIES.build(dict(spec))  # build validates the whole tree once, before any weight exists
 
 
 def list_components() -> dict[str, list[str]]:

@@ -29,6 +29,8 @@ from typing import Any
 
 import torch
 
+from cliport.errors import CliportError
+
 __all__ = [
     "CheckpointError",
     "atomic_write_bytes",
@@ -55,7 +57,7 @@ STEP_RE = re.compile(r"^step-(\d{7,})$")
 OPTIMIZER_FILES = ("optimizer.safetensors", "optimizer.json")
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(CliportError, RuntimeError):
     """A checkpoint is missing, incomplete or damaged. The message names the file."""
 
 

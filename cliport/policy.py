@@ -3,6 +3,10 @@
 ``PickPlacePolicy`` is registered as ``pick_place`` in the ``policies`` registry. The ``streams``
 spec is the template used by every FCN of both heads (pick, place key, place query); the heads
 build their FCNs from it with their own output fusion and channel count.
+
+The heads are checked by what their classes declare, not by their registered names: ``kind``
+(``"pick"`` or ``"place"``) must match the slot, and ``goal_image`` must be true exactly when
+``goal`` is ``image``.
 """
 from __future__ import annotations
 
@@ -14,7 +18,7 @@ import torch
 from torch import nn
 
 from cliport import geometry
-from cliport.registry import HEADS, POLICIES, TEXT_ENCODERS, Child, SpecError, _join
+from cliport.registry import HEADS, POLICIES, TEXT_ENCODERS, Child, SpecError, join_path
 
 GoalKind = Literal["language", "image", "none"]
 
@@ -48,7 +52,7 @@ def _find_types(node: Any, path: str = "") -> list[tuple[str, str, dict]]:
         if "type" in node:
             found.append((path, node["type"], node))
         for key, value in node.items():
-            found.extend(_find_types(value, _join(path, key)))
+            found.extend(_find_types(value, join_path(path, key)))
     return found
 
 
@@ -91,30 +95,36 @@ class PickPlacePolicy(nn.Module):
     @classmethod
     def validate_spec(cls, node: dict, path: str) -> None:
         goal = node["goal"]
-        nodes = _find_types(node["streams"], _join(path, "streams"))
+        nodes = _find_types(node["streams"], join_path(path, "streams"))
         text_paths = sorted(p for p, t, _ in nodes if t in TEXT_ENCODERS)
         if goal == "language" and not text_paths:
-            raise SpecError(_join(path, "goal"), "goal is 'language' but no stream encodes language; "
+            raise SpecError(join_path(path, "goal"), "goal is 'language' but no stream encodes language; "
                             "add a text encoder or set goal: none")
         if goal in ("none", "image") and text_paths:
             raise SpecError(text_paths[0], f"goal is {goal!r} but this stream encodes language; "
                             "remove it (null) or set goal: language")
         for head in ("pick", "place"):
             head_type = node[head]["type"]
-            image_head = head_type.endswith("_image_goal")
+            head_cls = HEADS.get(head_type, join_path(path, head))
+            type_path = join_path(join_path(path, head), "type")
+            kind = getattr(head_cls, "kind", None)
+            if kind != head:
+                what = f"a {kind} head" if kind else "a head class without a kind attribute"
+                raise SpecError(type_path, f"the {head} slot needs a {head} head; {head_type!r} is {what}")
+            image_head = bool(getattr(head_cls, "goal_image", False))
             if (goal == "image") != image_head:
-                want = "an *_image_goal head" if goal == "image" else "a head without image goal"
-                raise SpecError(_join(_join(path, head), "type"), f"goal is {goal!r}, which needs {want}, got {head_type!r}")
+                want = "an image-goal head (goal_image = True)" if goal == "image" else "a head without image goal"
+                raise SpecError(type_path, f"goal is {goal!r}, which needs {want}, got {head_type!r}")
         two_stream = node["streams"]["type"] == "two_stream"
         for head in ("pick", "place"):
             if "output_fusion" not in node[head]:
                 continue
             fusion = node[head]["output_fusion"]
             if two_stream and fusion is None:
-                raise SpecError(_join(_join(path, head), "output_fusion"),
+                raise SpecError(join_path(join_path(path, head), "output_fusion"),
                                 "a two-stream FCN needs an output fusion to combine its streams")
             if not two_stream and fusion is not None:
-                raise SpecError(_join(_join(path, head), "output_fusion"),
+                raise SpecError(join_path(join_path(path, head), "output_fusion"),
                                 f"{node['streams']['type']!r} has a single stream: set output_fusion to null")
 
     # -- training --------------------------------------------------------------------------------

@@ -464,6 +464,7 @@ def two_stream_spec(**semantic):
 
 
 def test_two_stream_with_laterals_trains():
+    torch.manual_seed(0)  # the weights, not the tests run before in this process, decide the gradients
     fcn = build_fcn(two_stream_spec(), "fcn", in_channels=6, out_channels=3, output_fusion={"type": "conv"})
     assert fcn.uses_language and fcn.laterals
     assert fcn.semantic.expected_laterals == [1024, 512, 256, 128, 64, 32]

@@ -39,6 +39,7 @@ from typing import Any, Callable
 
 import torch
 
+from cliport.errors import CliportError
 from cliport.convert.unpickle import DamagedFileError, LazyTensor, TorchCheckpoint, UnsafePickleError, to_plain
 
 __all__ = [
@@ -57,7 +58,7 @@ __all__ = [
 CLIP_FILE = "clip_rn50.safetensors"
 
 
-class ConversionError(ValueError):
+class ConversionError(CliportError, ValueError):
     """The checkpoint cannot be converted; the message names the file and the keys."""
 
 
@@ -468,14 +469,17 @@ def convert_checkpoint(path: str | os.PathLike, out: str | os.PathLike, *, prese
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="cliport convert original-checkpoint",
-                                description="convert a released CLIPort .ckpt into a run folder for cliport eval")
+    from cliport.cli_util import add_data_root, add_output, command_parser
+
+    p = command_parser("cliport convert original-checkpoint",
+                       "convert a released CLIPort .ckpt into a run folder for cliport eval",
+                       ["cliport convert original-checkpoint steps=400000.ckpt --out runs/released-cliport --data data"])
     p.add_argument("path", help="the released .ckpt file")
-    p.add_argument("--out", required=True, help="run folder to write")
+    add_output(p, "run folder to write", required=True)
     p.add_argument("--preset", default=None, choices=sorted(LAYOUTS), help="default: detected from the file")
     p.add_argument("--precision", default="fp16", choices=("fp16", "fp32"),
                    help="CLIP precision in the converted spec (fp16: the original's numerics)")
-    p.add_argument("--data", default=None, help="dataset root to record in run.json (for cliport eval)")
+    add_data_root(p, "recorded in run.json, where cliport eval finds the scenes", default=None)
     p.add_argument("--step", type=int, default=None, help="step number of the checkpoint folder (default: global_step)")
     p.add_argument("--allow-unknown", action="store_true", help="report keys outside the layout instead of failing")
     return p

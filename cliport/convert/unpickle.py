@@ -29,6 +29,8 @@ from typing import Any, BinaryIO
 import numpy as np
 import torch
 
+from cliport.errors import CliportError
+
 __all__ = [
     "UnsafePickleError",
     "DamagedFileError",
@@ -43,11 +45,11 @@ __all__ = [
 ]
 
 
-class UnsafePickleError(pickle.UnpicklingError):
+class UnsafePickleError(CliportError, pickle.UnpicklingError):
     """The pickle asks to call something this reader does not run."""
 
 
-class DamagedFileError(ValueError):
+class DamagedFileError(CliportError, ValueError):
     """The file is truncated, damaged or not in the expected format. The message names it."""
 
 

@@ -44,6 +44,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
+from cliport.errors import CliportError
 from cliport.geometry import IMAGE_SHAPE, policy_image, xyz_to_pix
 from cliport.io import atomic_write_bytes  # re-exported: the data package's writes use it
 from cliport.io import atomic_write_json as _atomic_write_json
@@ -86,7 +87,7 @@ _ARRAY_KEYS = {
 _OPTIONAL_KEYS = {"camera_color": np.uint8, "camera_depth": np.float32}
 
 
-class EpisodeError(ValueError):
+class EpisodeError(CliportError, ValueError):
     """An episode or dataset file is missing, truncated, corrupted or malformed.
 
     The message always starts with the file's path and names the field or problem.

@@ -19,11 +19,11 @@ from typing import Callable, Iterable
 import torch
 from torch import nn
 
-from cliport.registry import SpecError
+from cliport.registry import SpecError, join_path
 
 from .shared import PRECISION_DTYPES, FrozenHolder, SharedModel, default_convert, shared_model
 
-__all__ = ["PyramidEncoder", "check_model_name", "meta_build", "quiet_logger", "check_rgb", "option_path"]
+__all__ = ["PyramidEncoder", "check_model_name", "meta_build", "quiet_logger", "check_rgb"]
 
 logger = logging.getLogger("cliport.encoders")
 _reported: set[tuple] = set()
@@ -50,17 +50,13 @@ def quiet_logger(name: str):
         log.setLevel(level)
 
 
-def option_path(path: str, option: str) -> str:
-    return f"{path}.{option}" if path else option
-
-
 def check_model_name(name: str, known: Iterable[str], library: str, path: str, how: str = "") -> None:
     known = list(known)
     if name in known:
         return
     close = difflib.get_close_matches(name, known, n=3, cutoff=0.6)
     hint = f"; did you mean {', '.join(repr(c) for c in close)}?" if close else ""
-    raise SpecError(option_path(path, "model"), f"{name!r} is not a {library} model{hint}{how}")
+    raise SpecError(join_path(path, "model"), f"{name!r} is not a {library} model{hint}{how}")
 
 
 def meta_build(build: Callable[[], nn.Module]) -> nn.Module:

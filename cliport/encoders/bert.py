@@ -14,12 +14,13 @@ from __future__ import annotations
 
 import os
 import threading
+from typing import Annotated
 
 import torch
 from torch import nn
 
 from cliport.features import TextFeatures
-from cliport.registry import TEXT_ENCODERS, SpecError
+from cliport.registry import TEXT_ENCODERS, Range
 
 from .shared import (
     FrozenHolder,
@@ -129,12 +130,6 @@ def load_bert_tokenizer(tokenizer: str):
         return tok
 
 
-def _validate(resolved: dict, path: str) -> None:
-    projection = resolved.get("projection")
-    if isinstance(projection, int) and projection < 1:
-        raise SpecError(f"{path}.projection" if path else "projection", f"must be a positive size, got {projection}")
-
-
 def _mean_pool(hidden: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     weights = mask.to(hidden.dtype).unsqueeze(-1)
     return (hidden * weights).sum(dim=1) / weights.sum(dim=1).clamp_min(1.0)
@@ -150,19 +145,15 @@ class DistilBert(FrozenHolder):
     ``tokens [B, T, 768]``, ``mask [B, T]``. Frozen: the pooled features of each distinct string
     are computed once per device and shared; the projection runs after the cache lookup."""
 
-    validate_spec = staticmethod(_validate)
-
     def __init__(
         self,
         *,
         weights: str | None = "distilbert-base-uncased",
         tokenizer: str = "distilbert-base-uncased",
         frozen: bool = True,
-        projection: int = 1024,
+        projection: Annotated[int, Range(min=1)] = 1024,
     ):
         super().__init__()
-        if projection < 1:
-            raise ValueError(f"{spec_option_path('projection')}: must be a positive size, got {projection}")
         self.weights = weights
         self.frozen = frozen
         self.tokenizer_source = tokenizer

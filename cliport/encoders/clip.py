@@ -19,7 +19,7 @@ import torch
 from torch import nn
 
 from cliport.features import TextFeatures
-from cliport.registry import TEXT_ENCODERS, VISION_ENCODERS, SpecError
+from cliport.registry import TEXT_ENCODERS, VISION_ENCODERS, SpecError, join_path
 
 from .shared import (
     PRECISION_DTYPES,
@@ -150,7 +150,7 @@ def _validate_weights(resolved: dict, path: str) -> None:
     if weights is None or weights in _KNOWN_TAGS or os.path.isfile(weights) or weights in clip_tags():
         return
     raise SpecError(
-        f"{path}.weights" if path else "weights",
+        join_path(path, "weights"),
         f"{weights!r} is neither an open_clip pretrained tag for {CLIP_MODEL_NAME} "
         f"({', '.join(clip_tags())}) nor an existing file",
     )

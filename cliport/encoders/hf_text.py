@@ -18,15 +18,15 @@ from __future__ import annotations
 import json
 import os
 import threading
-from typing import Literal
+from typing import Annotated, Literal
 
 import torch
 from torch import nn
 
 from cliport.features import TextFeatures
-from cliport.registry import TEXT_ENCODERS, SpecError
+from cliport.registry import TEXT_ENCODERS, Range, SpecError, join_path
 
-from .backbone import option_path, report_once
+from .backbone import report_once
 from .clip import _hf_cache_dir
 from .shared import (
     FrozenHolder,
@@ -135,18 +135,15 @@ def load_hf_tokenizer(source: str):
 def _validate(resolved: dict, path: str) -> None:
     weights = resolved.get("weights")
     if weights not in (None, "pretrained") and not os.path.isdir(weights):
-        raise SpecError(option_path(path, "weights"),
+        raise SpecError(join_path(path, "weights"),
                         f"{weights!r} is neither 'pretrained' (the weights of 'model') nor a local directory; "
                         f"null gives random weights")
-    projection = resolved.get("projection")
-    if projection is not None and projection < 1:
-        raise SpecError(option_path(path, "projection"), f"must be a positive size, got {projection}")
     config = resolved.get("config")
     if config is not None:
         try:
             json.dumps(config)
         except TypeError:
-            raise SpecError(option_path(path, "config"), "must be plain data (numbers, strings, lists, mappings)") from None
+            raise SpecError(join_path(path, "config"), "must be plain data (numbers, strings, lists, mappings)") from None
 
 
 def _hidden_size(config) -> int:
@@ -187,7 +184,7 @@ class HFText(FrozenHolder):
         tokenizer: str | None = None,
         config: dict | None = None,
         pooling: Literal["cls", "mean", "eos"] = "mean",
-        projection: int | None = None,
+        projection: Annotated[int | None, Range(min=1)] = None,
         frozen: bool = True,
         max_length: int | None = None,
     ):

@@ -18,7 +18,7 @@ from typing import Literal
 import torch
 from torch import nn
 
-from cliport.registry import VISION_ENCODERS, SpecError
+from cliport.registry import VISION_ENCODERS, SpecError, join_path
 
 from .clip import _check_rgb
 from .shared import (
@@ -112,7 +112,7 @@ def _validate(resolved: dict, path: str) -> None:
     if weights is None or weights.upper() in _KNOWN_NAMES or os.path.isfile(weights) or _weights_enum(weights):
         return
     raise SpecError(
-        f"{path}.weights" if path else "weights",
+        join_path(path, "weights"),
         f"{weights!r} is neither a torchvision ResNet50 weights name ({', '.join(resnet50_weight_names())}) "
         f"nor an existing file",
     )

@@ -23,9 +23,9 @@ import torch
 from torch import nn
 
 from cliport.features import TextFeatures
-from cliport.registry import TEXT_ENCODERS, VISION_ENCODERS, SpecError
+from cliport.registry import TEXT_ENCODERS, VISION_ENCODERS, SpecError, join_path
 
-from .backbone import PyramidEncoder, check_model_name, meta_build, option_path, quiet_logger, report_once
+from .backbone import PyramidEncoder, check_model_name, meta_build, quiet_logger, report_once
 from .clip import CLIP_MODEL_NAME, _hf_cache_dir, clip_convert, load_clip
 from .shared import (
     FrozenHolder,
@@ -111,7 +111,7 @@ def _validate_model_and_weights(resolved: dict, path: str) -> None:
     weights = resolved.get("weights")
     if weights is None or os.path.isfile(weights) or weights in open_clip_tags(model):
         return
-    raise SpecError(option_path(path, "weights"),
+    raise SpecError(join_path(path, "weights"),
                     f"{weights!r} is neither an open_clip pretrained tag for {model} "
                     f"({', '.join(open_clip_tags(model)) or 'none'}) nor an existing file; null gives random weights")
 
@@ -222,7 +222,7 @@ class OpenClipVision(PyramidEncoder):
             try:
                 self.blocks = check_blocks(blocks, depth)
             except ValueError as err:
-                raise ValueError(f"{spec_option_path('blocks')}: {err}") from None
+                raise SpecError(spec_option_path("blocks"), str(err)) from None
             self.pyramid = SimpleFeaturePyramid(dim, pyramid)
             self.out_channels = list(self.pyramid.out_channels)
             self.strides = list(self.pyramid.strides)

@@ -25,6 +25,9 @@ from typing import Any, Callable, Hashable, Iterable
 import torch
 from torch import nn
 
+from cliport.errors import CliportError
+from cliport.registry import current_path, join_path
+
 __all__ = [
     "WeightsNotFoundError",
     "LRUCache",
@@ -61,7 +64,7 @@ RANDOM_INIT_SEED = 0
 DEFAULT_CACHE_SIZE = 4096
 
 
-class WeightsNotFoundError(FileNotFoundError):
+class WeightsNotFoundError(CliportError, FileNotFoundError):
     """Named pretrained weights are not in the local cache and cannot be downloaded."""
 
 
@@ -333,11 +336,7 @@ class FrozenHolder(nn.Module):
 
 def spec_option_path(option: str) -> str:
     """The dotted spec path of ``option`` of the component being built (for error messages)."""
-    from cliport import registry
-
-    var = getattr(registry, "_build_path", None)
-    path = var.get() if var is not None else ""
-    return f"{path}.{option}" if path else option
+    return join_path(current_path(), option)
 
 
 def cached_rows(cache: LRUCache, texts: list[str], encode_batch: Callable[[list[str]], list[tuple]],

@@ -21,9 +21,9 @@ from typing import Literal
 import torch
 from torch import nn
 
-from cliport.registry import VISION_ENCODERS, SpecError
+from cliport.registry import VISION_ENCODERS, SpecError, join_path
 
-from .backbone import PyramidEncoder, check_model_name, meta_build, option_path, report_once
+from .backbone import PyramidEncoder, check_model_name, meta_build, report_once
 from .clip import _hf_cache_dir
 from .shared import WeightsNotFoundError, seeded_init, source_id, spec_option_path
 from .vit import SimpleFeaturePyramid, check_blocks, make_timm_vit_dynamic, timm_vit_tokens, vit_input
@@ -134,7 +134,7 @@ class TimmVision(PyramidEncoder):
             try:
                 self.blocks = check_blocks(blocks, plan["depth"])
             except ValueError as err:
-                raise ValueError(f"{spec_option_path('blocks')}: {err}") from None
+                raise SpecError(spec_option_path("blocks"), str(err)) from None
             self.pyramid = SimpleFeaturePyramid(plan["dim"], pyramid)
             self.out_channels = list(self.pyramid.out_channels)
             self.strides = list(self.pyramid.strides)
@@ -151,7 +151,7 @@ class TimmVision(PyramidEncoder):
             check_model_name(model, timm.list_models(), "timm", path, " (see timm.list_models())")
         weights = resolved.get("weights")
         if weights not in (None, "pretrained") and not os.path.isfile(weights):
-            raise SpecError(option_path(path, "weights"),
+            raise SpecError(join_path(path, "weights"),
                             f"{weights!r} is neither 'pretrained' (timm's pretrained weights of the model) nor an "
                             f"existing file; null gives random weights")
         plan = timm_plan(model)
@@ -159,7 +159,7 @@ class TimmVision(PyramidEncoder):
             n = len(plan["strides"])
             bad = [i for i in resolved["out_indices"] if not -n <= i < n]
             if bad:
-                raise SpecError(option_path(path, "out_indices"), f"{bad} out of range: {model} has {n} feature levels")
+                raise SpecError(join_path(path, "out_indices"), f"{bad} out of range: {model} has {n} feature levels")
 
     @classmethod
     def spec_strides(cls, resolved: dict) -> list[int]:

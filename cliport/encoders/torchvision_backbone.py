@@ -24,9 +24,9 @@ from typing import Literal
 import torch
 from torch import nn
 
-from cliport.registry import VISION_ENCODERS, SpecError
+from cliport.registry import VISION_ENCODERS, SpecError, join_path
 
-from .backbone import PyramidEncoder, check_model_name, meta_build, option_path, report_once
+from .backbone import PyramidEncoder, check_model_name, meta_build, report_once
 from .imagenet import IMAGENET_MEAN, IMAGENET_STD, _resnet_trunk, load_resnet50
 from .shared import WeightsNotFoundError, is_offline, read_state_dict, seeded_init, source_id, spec_option_path
 
@@ -122,9 +122,9 @@ def _plan(net: nn.Module, return_nodes: tuple[str, ...] | None):
     features = getattr(net, "features", None)
     if isinstance(features, nn.Sequential):
         return ("features", None)
-    raise ValueError(f"{spec_option_path('model')}: {type(net).__name__} has neither ResNet stages nor a 'features' "
-                     f"sequence; name the feature nodes with the option 'return_nodes' "
-                     f"(torchvision.models.feature_extraction.get_graph_node_names lists them)")
+    raise SpecError(spec_option_path("model"), f"{type(net).__name__} has neither ResNet stages nor a 'features' "
+                    f"sequence; name the feature nodes with the option 'return_nodes' "
+                    f"(torchvision.models.feature_extraction.get_graph_node_names lists them)")
 
 
 def _run(kind: str, net: nn.Module, extractor, take: list[int] | None, x: torch.Tensor) -> list[torch.Tensor]:
@@ -214,13 +214,13 @@ class TorchvisionVision(PyramidEncoder):
                          " (see torchvision.models.list_models())")
         weights = resolved.get("weights")
         if weights is not None and not os.path.isfile(weights) and _weights_enum(model, weights) is None:
-            raise SpecError(option_path(path, "weights"),
+            raise SpecError(join_path(path, "weights"),
                             f"{weights!r} is neither a torchvision {model} weights name "
                             f"({', '.join(_weight_names(model))}) nor an existing file; null gives random weights")
         try:
             _structure(model, tuple(resolved["return_nodes"]) if resolved.get("return_nodes") else None)
         except ValueError as err:
-            raise SpecError(option_path(path, "return_nodes"), str(err).split(": ", 1)[-1]) from None
+            raise SpecError(join_path(path, "return_nodes"), str(err).split(": ", 1)[-1]) from None
 
     @classmethod
     def spec_strides(cls, resolved: dict) -> list[int]:

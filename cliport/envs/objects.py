@@ -32,6 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cliport.errors import CliportError
+
 __all__ = [
     "GOOGLE_OBJECT_NAMES", "GOOGLE_UNSEEN_TRAIN", "GOOGLE_UNSEEN_EVAL", "GOOGLE_OBJECTS_ENV",
     "BUILTIN_OBJECT_NAMES", "BUILTIN_UNSEEN_TRAIN", "BUILTIN_UNSEEN_EVAL", "REFERENCE_EXTENT",
@@ -82,7 +84,7 @@ REFERENCE_EXTENT = 0.1
 _MODES = ("train", "val", "test")
 
 
-class ObjectsFolderMissing(FileNotFoundError):
+class ObjectsFolderMissing(CliportError, FileNotFoundError):
     """The Google Scanned Objects folder (or one of its files) is not where it should be."""
 
 

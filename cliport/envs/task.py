@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import CliportError
 from ..geometry import PIXEL_SIZE, TASK_BOUNDS, pix_to_xyz, yaw_from_quat
 
 # ---------------------------------------------------------------------------------------------
@@ -180,7 +181,7 @@ class Goal:
                 raise ValueError("a 'zone' goal needs params = (object_points, [(zone_pose, zone_size)])")
 
 
-class SceneError(RuntimeError):
+class SceneError(CliportError, RuntimeError):
     """Raised by a task's reset when a scene cannot be built (for example no free space for an
     object); the environment then rebuilds the scene with the next draws of the same generator."""
 

@@ -26,7 +26,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from cliport.features import expand_batch
-from cliport.registry import DERIVED, FUSIONS
+from cliport.registry import DERIVED, FUSIONS, Range, SpecError, current_path, join_path
 
 __all__ = [
     "Fusion",
@@ -62,6 +62,10 @@ def tile_like(x2: torch.Tensor, x1: torch.Tensor) -> torch.Tensor:
     return expand_batch(x2, n)
 
 
+#: The channel count of x1, derived by the parent that builds a fusion.
+Channels = Annotated[int, DERIVED, Range(min=1)]
+
+
 class Fusion(nn.Module):
     """Base class: holds ``channels``, the optional vector projection and ``out_channels``.
 
@@ -71,8 +75,6 @@ class Fusion(nn.Module):
 
     def __init__(self, channels: int, vector_dim: int | None, proj_dim: int | None = None):
         super().__init__()
-        if channels <= 0:
-            raise ValueError(f"{type(self).__name__}: channels must be positive, got {channels}")
         self.channels = channels
         self.vector_dim = vector_dim
         self.proj_dim = channels if proj_dim is None else proj_dim
@@ -117,7 +119,7 @@ class Fusion(nn.Module):
 class FusionAdd(Fusion):
     """``x1 + x2``. Output ``[N, C, H, W]``."""
 
-    def __init__(self, *, channels: Annotated[int, DERIVED], vector_dim: Annotated[int | None, DERIVED] = None):
+    def __init__(self, *, channels: Channels, vector_dim: Annotated[int | None, DERIVED] = None):
         super().__init__(channels, vector_dim)
 
     def fuse(self, x1, x2):
@@ -129,7 +131,7 @@ class FusionAdd(Fusion):
 class FusionMult(Fusion):
     """Hadamard product ``x1 * x2`` (the paper's language conditioning). Output ``[N, C, H, W]``."""
 
-    def __init__(self, *, channels: Annotated[int, DERIVED], vector_dim: Annotated[int | None, DERIVED] = None):
+    def __init__(self, *, channels: Channels, vector_dim: Annotated[int | None, DERIVED] = None):
         super().__init__(channels, vector_dim)
 
     def fuse(self, x1, x2):
@@ -141,7 +143,7 @@ class FusionMult(Fusion):
 class FusionMax(Fusion):
     """Element-wise ``max(x1, x2)``. Output ``[N, C, H, W]``."""
 
-    def __init__(self, *, channels: Annotated[int, DERIVED], vector_dim: Annotated[int | None, DERIVED] = None):
+    def __init__(self, *, channels: Channels, vector_dim: Annotated[int | None, DERIVED] = None):
         super().__init__(channels, vector_dim)
 
     def fuse(self, x1, x2):
@@ -160,14 +162,15 @@ class FusionConcat(Fusion):
     def __init__(
         self,
         *,
-        channels: Annotated[int, DERIVED],
+        channels: Channels,
         vector_dim: Annotated[int | None, DERIVED] = None,
         x2_channels: Annotated[int | None, DERIVED] = None,
     ):
         super().__init__(channels, vector_dim)
         self.x2_channels = channels if x2_channels is None else x2_channels
         if vector_dim is not None and x2_channels is not None and x2_channels != channels:
-            raise ValueError("FusionConcat: a projected vector has `channels` channels; x2_channels must match")
+            raise SpecError(join_path(current_path(), "x2_channels"),
+                            f"a projected vector has channels={channels} channels; the parent passes {x2_channels}")
         self.out_channels = channels + self.x2_channels
 
     def fuse(self, x1, x2):
@@ -185,7 +188,7 @@ class FusionConv(Fusion):
     def __init__(
         self,
         *,
-        channels: Annotated[int, DERIVED],
+        channels: Channels,
         vector_dim: Annotated[int | None, DERIVED] = None,
         out_channels: Annotated[int | None, DERIVED] = None,
     ):
@@ -210,7 +213,7 @@ class FusionConvLat(Fusion):
     def __init__(
         self,
         *,
-        channels: Annotated[int, DERIVED],
+        channels: Channels,
         lateral_channels: Annotated[int | None, DERIVED] = None,
         vector_dim: Annotated[int | None, DERIVED] = None,
         out_channels: Annotated[int | None, DERIVED] = None,
@@ -236,7 +239,7 @@ class FusionDeepConv(Fusion):
     def __init__(
         self,
         *,
-        channels: Annotated[int, DERIVED],
+        channels: Channels,
         vector_dim: Annotated[int | None, DERIVED] = None,
         out_channels: Annotated[int | None, DERIVED] = None,
     ):
@@ -266,7 +269,7 @@ class FusionFiLM(Fusion):
     per-position FiLM. There is no separate projection. Output ``[N, C, H, W]``.
     """
 
-    def __init__(self, *, channels: Annotated[int, DERIVED], vector_dim: Annotated[int | None, DERIVED] = None):
+    def __init__(self, *, channels: Channels, vector_dim: Annotated[int | None, DERIVED] = None):
         super().__init__(channels, None)
         self.vector_dim = vector_dim
         if vector_dim is not None:

@@ -11,17 +11,22 @@ the numerics differ from the paper's model. The default, ``true``, pads as the o
 """
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, ClassVar, Literal
 
 import torch
 from torch import nn
 
 from cliport.heads.losses import HeadOutput, Reduction, decode, heatmap_cross_entropy
 from cliport.heads.rotation import rotate, rotation_angles
-from cliport.registry import DERIVED, HEADS, Child, SpecError
+from cliport.registry import DERIVED, HEADS, Child, Range, SpecError, join_path
 from cliport.streams.fcn import build_fcn
 
-__all__ = ["Attention", "square_padding"]
+__all__ = ["Attention", "HeadKind", "Rotations", "square_padding"]
+
+#: What a head predicts; the policy reads a head class's ``kind`` to check its pick and place slots.
+HeadKind = Literal["pick", "place"]
+#: The number of discrete rotations of a head.
+Rotations = Annotated[int, Range(min=1)]
 
 
 def square_padding(h: int, w: int) -> tuple[int, int, int, int]:
@@ -31,32 +36,25 @@ def square_padding(h: int, w: int) -> tuple[int, int, int, int]:
     return top, side - h - top, left, side - w - left
 
 
-def check_rotations(node: dict, path: str, option: str = "n_rotations") -> None:
-    if node[option] < 1:
-        raise SpecError(f"{path}.{option}" if path else option, f"must be at least 1, got {node[option]}")
-
-
 @HEADS.register("attention")
 class Attention(nn.Module):
     """Pick affordances ``[B, R, H, W]`` for an image and an optional language goal."""
 
-    is_place = False
+    kind: ClassVar[HeadKind] = "pick"
+    #: whether the goal is a goal image (the policy's ``goal: image``) rather than language or none
+    goal_image: ClassVar[bool] = False
 
     def __init__(
         self,
         *,
         streams: Annotated[dict, DERIVED],
         in_channels: Annotated[int, DERIVED] = 6,
-        n_rotations: int = 1,
+        n_rotations: Rotations = 1,
         output_fusion: Annotated[dict | None, Child("fusions")] = {"type": "add"},  # noqa: B006 - read only
         pad_to_square: bool = True,
         loss_reduction: Reduction = "mean",
     ):
         super().__init__()
-        if n_rotations < 1:
-            raise ValueError(f"attention: n_rotations must be at least 1, got {n_rotations}")
-        if not pad_to_square and n_rotations > 1:
-            raise ValueError("attention: pad_to_square=False needs n_rotations=1 (rotations need the square padding)")
         self.n_rotations = n_rotations
         self.pad_to_square = pad_to_square
         self.loss_reduction = loss_reduction
@@ -64,9 +62,8 @@ class Attention(nn.Module):
 
     @classmethod
     def validate_spec(cls, node: dict, path: str) -> None:
-        check_rotations(node, path)
-        if not node.get("pad_to_square", True) and node["n_rotations"] > 1:
-            raise SpecError(f"{path}.pad_to_square" if path else "pad_to_square",
+        if not node["pad_to_square"] and node["n_rotations"] > 1:
+            raise SpecError(join_path(path, "pad_to_square"),
                             f"false needs n_rotations: 1 (rotations need the square padding), "
                             f"got n_rotations: {node['n_rotations']}")
 

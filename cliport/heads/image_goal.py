@@ -6,18 +6,19 @@
   goal image and its rotated crops around the same pivot; its features are *added* to the key
   features and to the query kernels before the correlation.
 
-Both default to ``output_fusion: null``: the image-goal Transporter is single-stream.
+Both default to ``output_fusion: null``: the image-goal Transporter is single-stream. That is
+the only option they declare; the others are their parent's (the registry reads the parent's
+schema through ``**options``, see :mod:`cliport.registry`).
 """
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, ClassVar
 
 import torch
 
 from cliport.heads.attention import Attention
-from cliport.heads.losses import Reduction
 from cliport.heads.transport import Transport
-from cliport.registry import DERIVED, HEADS, Child
+from cliport.registry import HEADS, Child
 from cliport.streams.fcn import build_fcn
 
 __all__ = ["AttentionImageGoal", "TransportImageGoal"]
@@ -35,18 +36,10 @@ def _goal_image(goal, image: torch.Tensor, where: str) -> torch.Tensor:
 class AttentionImageGoal(Attention):
     """Pick head on ``image * goal_image`` (element-wise, raw values, zero padded)."""
 
-    def __init__(
-        self,
-        *,
-        streams: Annotated[dict, DERIVED],
-        in_channels: Annotated[int, DERIVED] = 6,
-        n_rotations: int = 1,
-        output_fusion: Annotated[dict | None, Child("fusions")] = None,
-        pad_to_square: bool = True,
-        loss_reduction: Reduction = "mean",
-    ):
-        super().__init__(streams=streams, in_channels=in_channels, n_rotations=n_rotations,
-                         output_fusion=output_fusion, pad_to_square=pad_to_square, loss_reduction=loss_reduction)
+    goal_image: ClassVar[bool] = True
+
+    def __init__(self, *, output_fusion: Annotated[dict | None, Child("fusions")] = None, **options):
+        super().__init__(output_fusion=output_fusion, **options)
 
     def _input(self, image, goal):
         # zero padding commutes with the element-wise product, so multiplying first is the same
@@ -60,25 +53,10 @@ class AttentionImageGoal(Attention):
 class TransportImageGoal(Transport):
     """Place head whose key and query features are summed with a shared goal network's features."""
 
-    def __init__(
-        self,
-        *,
-        streams: Annotated[dict, DERIVED],
-        in_channels: Annotated[int, DERIVED] = 6,
-        n_rotations: int = 36,
-        crop_size: int = 64,
-        kernel_dim: int = 3,
-        output_fusion: Annotated[dict | None, Child("fusions")] = None,
-        correlation: Literal["direct", "fft"] = "direct",
-        resample: Literal["exact", "original"] = "exact",
-        rotation: Literal["exact", "kornia"] = "exact",
-        query_rotation: Literal["input", "features"] = "input",
-        loss_reduction: Reduction = "mean",
-    ):
-        super().__init__(streams=streams, in_channels=in_channels, n_rotations=n_rotations, crop_size=crop_size,
-                         kernel_dim=kernel_dim, output_fusion=output_fusion, correlation=correlation,
-                         resample=resample, rotation=rotation, query_rotation=query_rotation,
-                         loss_reduction=loss_reduction)
+    goal_image: ClassVar[bool] = True
+
+    def __init__(self, *, output_fusion: Annotated[dict | None, Child("fusions")] = None, **options):
+        super().__init__(output_fusion=output_fusion, **options)
 
     def _build(self, streams, in_channels, output_fusion) -> None:
         super()._build(streams, in_channels, output_fusion)

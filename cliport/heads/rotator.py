@@ -15,16 +15,16 @@ each by its number of classes, as the original's mean reduction does.
 from __future__ import annotations
 
 import math
-from typing import Annotated
+from typing import Annotated, ClassVar
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from cliport.heads.attention import Attention, check_rotations
+from cliport.heads.attention import Attention, HeadKind, Rotations
 from cliport.heads.losses import HeadOutput, Reduction, heatmap_cross_entropy, heatmap_softmax, rotation_indices
 from cliport.heads.rotation import rotated_crops, rotation_angles
-from cliport.heads.transport import check_crop_size, check_pivot
+from cliport.heads.transport import CropSize, check_pivot
 from cliport.registry import DERIVED, HEADS, Child
 from cliport.streams.fcn import build_fcn
 
@@ -35,21 +35,20 @@ __all__ = ["Rotator"]
 class Rotator(nn.Module):
     """Pick pixel from the locator, pick angle from the rotator's k rotated crops at that pixel."""
 
-    is_place = False
+    kind: ClassVar[HeadKind] = "pick"
+    goal_image: ClassVar[bool] = False
 
     def __init__(
         self,
         *,
         streams: Annotated[dict, DERIVED],
         in_channels: Annotated[int, DERIVED] = 6,
-        n_rotations: int = 36,
-        crop_size: int = 64,
+        n_rotations: Rotations = 36,
+        crop_size: CropSize = 64,
         output_fusion: Annotated[dict | None, Child("fusions")] = {"type": "add"},  # noqa: B006 - read only
         loss_reduction: Reduction = "mean",
     ):
         super().__init__()
-        if n_rotations < 1 or crop_size < 16 or crop_size % 16:
-            raise ValueError(f"rotator: invalid n_rotations={n_rotations} or crop_size={crop_size} (a multiple of 16)")
         self.n_rotations = n_rotations
         self.crop_size = crop_size
         self.loss_reduction = loss_reduction
@@ -57,11 +56,6 @@ class Rotator(nn.Module):
                                  output_fusion=output_fusion, loss_reduction=loss_reduction)
         self.rotator = build_fcn(streams, "rotator", in_channels=in_channels, out_channels=1,
                                  output_fusion=output_fusion)
-
-    @classmethod
-    def validate_spec(cls, node: dict, path: str) -> None:
-        check_rotations(node, path)
-        check_crop_size(node, path)
 
     def rotation_logits(self, image: torch.Tensor, goal, pixel: torch.Tensor) -> torch.Tensor:
         """Scores ``[B, k]`` of the k rotations of the crop centred on ``pixel [B, 2]``."""

@@ -20,21 +20,23 @@ kernels differ from the paper's; the default, ``input``, rotates the input as th
 """
 from __future__ import annotations
 
-from typing import Annotated, Literal
-
 import math
+from typing import Annotated, ClassVar, Literal
 
 import torch
 from torch import nn
 
-from cliport.heads.attention import check_rotations
+from cliport.heads.attention import HeadKind, Rotations
 from cliport.heads.correlation import transport_correlation
 from cliport.heads.losses import HeadOutput, Reduction, decode, heatmap_cross_entropy
 from cliport.heads.rotation import rotated_crops, rotation_angles
-from cliport.registry import DERIVED, HEADS, Child, SpecError
+from cliport.registry import DERIVED, HEADS, Child, MultipleOf, Range, SpecError, join_path
 from cliport.streams.fcn import build_fcn
 
-__all__ = ["Transport", "check_crop_size", "check_pivot", "query_window"]
+__all__ = ["Transport", "CropSize", "check_pivot", "query_window"]
+
+#: The side of the crops around a pixel: the streams downsample it by up to 16.
+CropSize = Annotated[int, Range(min=16), MultipleOf(16, reason="the streams downsample by up to 16")]
 
 
 def query_window(crop_size: int) -> int:
@@ -42,13 +44,6 @@ def query_window(crop_size: int) -> int:
     its centre pixel at every rotation (the corners reach ``(crop_size / 2) * sqrt(2)``)."""
     half = math.ceil((crop_size // 2 + 1) * math.sqrt(2))
     return 16 * math.ceil(2 * half / 16)
-
-
-def check_crop_size(node: dict, path: str) -> None:
-    size = node["crop_size"]
-    if size < 16 or size % 16:
-        raise SpecError(f"{path}.crop_size" if path else "crop_size",
-                        f"must be a positive multiple of 16 (the streams downsample by up to 16), got {size}")
 
 
 def check_pivot(pivot, batch: int, where: str) -> torch.Tensor:
@@ -64,16 +59,17 @@ def check_pivot(pivot, batch: int, where: str) -> torch.Tensor:
 class Transport(nn.Module):
     """Place affordances ``[B, R, H, W]`` given the image, the goal and the pick pixel."""
 
-    is_place = True
+    kind: ClassVar[HeadKind] = "place"
+    goal_image: ClassVar[bool] = False
 
     def __init__(
         self,
         *,
         streams: Annotated[dict, DERIVED],
         in_channels: Annotated[int, DERIVED] = 6,
-        n_rotations: int = 36,
-        crop_size: int = 64,
-        kernel_dim: int = 3,
+        n_rotations: Rotations = 36,
+        crop_size: CropSize = 64,
+        kernel_dim: Annotated[int, Range(min=1)] = 3,
         output_fusion: Annotated[dict | None, Child("fusions")] = {"type": "conv"},  # noqa: B006 - read only
         correlation: Literal["direct", "fft"] = "direct",
         resample: Literal["exact", "original"] = "exact",
@@ -82,9 +78,6 @@ class Transport(nn.Module):
         loss_reduction: Reduction = "mean",
     ):
         super().__init__()
-        if n_rotations < 1 or crop_size < 16 or crop_size % 16 or kernel_dim < 1:
-            raise ValueError(f"transport: invalid n_rotations={n_rotations}, crop_size={crop_size} "
-                             f"(a multiple of 16) or kernel_dim={kernel_dim}")
         self.n_rotations = n_rotations
         self.crop_size = crop_size
         self.pad = crop_size // 2
@@ -92,9 +85,6 @@ class Transport(nn.Module):
         self.correlation = correlation
         self.resample = resample
         self.rotation = rotation
-        if query_rotation == "features" and rotation == "kornia":
-            raise ValueError("transport: rotation='kornia' reproduces the original's input rotation; "
-                             "it cannot be combined with query_rotation='features'")
         self.query_rotation = query_rotation
         self.loss_reduction = loss_reduction
         self._build(streams, in_channels, output_fusion)
@@ -107,12 +97,8 @@ class Transport(nn.Module):
 
     @classmethod
     def validate_spec(cls, node: dict, path: str) -> None:
-        check_rotations(node, path)
-        check_crop_size(node, path)
-        if node["kernel_dim"] < 1:
-            raise SpecError(f"{path}.kernel_dim" if path else "kernel_dim", f"must be at least 1, got {node['kernel_dim']}")
-        if node.get("query_rotation") == "features" and node.get("rotation") == "kornia":
-            raise SpecError(f"{path}.rotation" if path else "rotation",
+        if node["query_rotation"] == "features" and node["rotation"] == "kornia":
+            raise SpecError(join_path(path, "rotation"),
                             "'kornia' reproduces the original's input rotation and needs query_rotation: input, "
                             "got query_rotation: features")
 

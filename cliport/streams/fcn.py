@@ -13,7 +13,7 @@ from typing import Annotated
 import torch
 from torch import nn
 
-from cliport.registry import DERIVED, FCNS, FUSIONS, STREAMS, Child, SpecError
+from cliport.registry import DERIVED, FCNS, FUSIONS, STREAMS, Child, SpecError, current_path, join_path
 
 __all__ = ["OneStream", "TwoStream", "build_fcn"]
 
@@ -71,30 +71,32 @@ class TwoStream(nn.Module):
         self.spatial = STREAMS.build(spatial, "spatial", in_channels=in_channels, out_channels=out_channels)
         lateral_channels = list(self.spatial.lateral_channels) if laterals else None
         if laterals and not lateral_channels:
-            raise ValueError(f"two_stream: laterals=True but spatial stream {spatial!r} produces none")
+            raise SpecError(join_path(current_path(), "laterals"),
+                            f"true but spatial stream {spatial.get('type')!r} produces no laterals")
         derived = {"in_channels": in_channels, "out_channels": out_channels}
         if isinstance(semantic, dict) and semantic.get("type") in STREAMS and \
                 "lateral_channels" not in STREAMS.options(semantic["type"]):
             if laterals:
-                raise ValueError(f"two_stream: laterals=True but semantic stream {semantic['type']!r} takes none; "
-                                 "set laterals: false")
+                raise SpecError(join_path(current_path(), "laterals"),
+                                f"true but semantic stream {semantic['type']!r} takes none; set laterals: false")
         else:
             derived["lateral_channels"] = lateral_channels
         self.semantic = STREAMS.build(semantic, "semantic", **derived)
         self.fusion = FUSIONS.build(output_fusion, "output_fusion", channels=out_channels)
         if getattr(self.fusion, "out_channels", out_channels) != out_channels:
-            raise ValueError(
-                f"two_stream: output_fusion {output_fusion.get('type')!r} gives {self.fusion.out_channels} "
-                f"channels, the FCN must output {out_channels}"
+            raise SpecError(
+                join_path(current_path(), "output_fusion"),
+                f"{output_fusion.get('type')!r} gives {self.fusion.out_channels} channels, the FCN must output "
+                f"{out_channels}",
             )
         self.uses_language = bool(getattr(self.spatial, "uses_language", False) or
                                   getattr(self.semantic, "uses_language", False))
 
     @classmethod
     def validate_spec(cls, node: dict, path: str) -> None:
-        spatial_cls = STREAMS.get(node["spatial"]["type"], f"{path}.spatial" if path else "spatial")
-        semantic_cls = STREAMS.get(node["semantic"]["type"], f"{path}.semantic" if path else "semantic")
-        where = f"{path}.laterals" if path else "laterals"
+        spatial_cls = STREAMS.get(node["spatial"]["type"], join_path(path, "spatial"))
+        semantic_cls = STREAMS.get(node["semantic"]["type"], join_path(path, "semantic"))
+        where = join_path(path, "laterals")
         if node["laterals"]:
             if not getattr(spatial_cls, "lateral_channels", []):
                 raise SpecError(

@@ -43,7 +43,17 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from cliport.registry import DERIVED, FUSIONS, STREAMS, TEXT_ENCODERS, VISION_ENCODERS, Child, SpecError
+from cliport.registry import (
+    DERIVED,
+    FUSIONS,
+    STREAMS,
+    TEXT_ENCODERS,
+    VISION_ENCODERS,
+    Child,
+    SpecError,
+    current_path,
+    join_path,
+)
 from cliport.streams.blocks import NORMALIZATION, ConvBlock, IdentityBlock, Normalize, Up, Upsample2x
 from cliport.streams.spatial import Stream, encode_language
 
@@ -127,7 +137,7 @@ def _check_encoder_strides(node: dict, path: str, needed, owner: str) -> None:
     vision = node.get("vision")
     if not isinstance(vision, dict):
         return
-    cls = VISION_ENCODERS.get(vision["type"], f"{path}.vision" if path else "vision")
+    cls = VISION_ENCODERS.get(vision["type"], join_path(path, "vision"))
     probe = getattr(cls, "spec_strides", None)
     if probe is None:
         return
@@ -138,7 +148,7 @@ def _check_encoder_strides(node: dict, path: str, needed, owner: str) -> None:
     if missing:
         model = f" (model {vision['model']!r})" if "model" in vision else ""
         raise SpecError(
-            f"{path}.vision" if path else "vision",
+            join_path(path, "vision"),
             f"vision encoder {vision['type']!r}{model} gives feature maps at strides {list(strides)}, but the "
             f"{owner} decoder needs maps at strides {', '.join(map(str, needed))}: stride "
             f"{', '.join(map(str, missing))} missing; choose other out_indices, another model, or a plain ViT "
@@ -209,9 +219,10 @@ class LingUNet(Stream):
             )
             for f in self.lang_fusions:
                 if f.out_channels != f.channels:
-                    raise ValueError(
-                        f"{name}: lang_fusion {lang_fusion.get('type')!r} changes the channel count "
-                        f"({f.channels} -> {f.out_channels}); language fusions must keep it"
+                    raise SpecError(
+                        join_path(current_path(), "lang_fusion"),
+                        f"{lang_fusion.get('type')!r} changes the channel count "
+                        f"({f.channels} -> {f.out_channels}); language fusions must keep it",
                     )
         else:
             self.lang_fusions = None
@@ -222,8 +233,9 @@ class LingUNet(Stream):
         if lateral_channels is not None:
             lateral_channels = [int(v) for v in lateral_channels]
             if len(lateral_channels) != 6:
-                raise ValueError(
-                    f"{name}: expected 6 lateral channel counts (ResNet45_10s layout), got {lateral_channels}"
+                raise SpecError(
+                    join_path(current_path(), "lateral_channels"),
+                    f"expected 6 lateral channel counts (ResNet45_10s layout), got {lateral_channels}",
                 )
             points = widths + list(_TAIL)
             self.lateral_fusions = nn.ModuleList(
@@ -232,9 +244,10 @@ class LingUNet(Stream):
             )
             for ch, f in zip(points, self.lateral_fusions):
                 if getattr(f, "out_channels", ch) != ch:
-                    raise ValueError(
-                        f"{name}: lateral_fusion {lateral_fusion.get('type')!r} changes the channel count "
-                        f"({ch} -> {f.out_channels}); lateral fusions must keep it"
+                    raise SpecError(
+                        join_path(current_path(), "lateral_fusion"),
+                        f"{lateral_fusion.get('type')!r} changes the channel count "
+                        f"({ch} -> {f.out_channels}); lateral fusions must keep it",
                     )
             self.expected_laterals = lateral_channels
         else:

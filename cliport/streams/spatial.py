@@ -15,7 +15,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from cliport.features import TextFeatures
-from cliport.registry import DERIVED, FUSIONS, STREAMS, TEXT_ENCODERS, Child
+from cliport.registry import DERIVED, FUSIONS, STREAMS, TEXT_ENCODERS, Child, SpecError, current_path, join_path
 from cliport.streams.blocks import ConvBlock, IdentityBlock, Normalize, Upsample2x
 
 __all__ = ["Stream", "ResNet43_8s", "ResNet45_10s", "ResNetLang", "encode_language"]
@@ -144,9 +144,10 @@ class ResNetLang(_ResNet43Parts):
         self.lang_fuse3 = FUSIONS.build(lang_fusion, "lang_fusion", channels=128, vector_dim=dim)
         for f in (self.lang_fuse1, self.lang_fuse2, self.lang_fuse3):
             if f.out_channels != f.channels:
-                raise ValueError(
-                    f"resnet_lang: lang_fusion {lang_fusion.get('type')!r} changes the channel count "
-                    f"({f.channels} -> {f.out_channels}); language fusions must keep it"
+                raise SpecError(
+                    join_path(current_path(), "lang_fusion"),
+                    f"{lang_fusion.get('type')!r} changes the channel count "
+                    f"({f.channels} -> {f.out_channels}); language fusions must keep it",
                 )
 
     def forward(self, x, lang=None, laterals=None):
