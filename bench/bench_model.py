@@ -6,6 +6,8 @@ its peak resident memory is its own. Random weights (no downloads).
     python bench/bench_model.py                                  # cliport and transporter, B = 1, 4, 8
     python bench/bench_model.py --presets cliport --batch 1 --dtype bf16 --channels-last
     python bench/bench_model.py --presets all --batch 1 --iters 3
+    python bench/bench_model.py --presets cliport --batch 1 --modes train --activation-checkpointing blocks \
+        --adam-impl fused --optimizer-in-backward                # the training-memory switches
 """
 from __future__ import annotations
 
@@ -21,6 +23,8 @@ import time
 import torch
 
 from _machine import device_name
+
+from cliport import memory
 
 H, W = 320, 160
 
@@ -85,7 +89,15 @@ def run_one(args) -> dict:
     policy = cliport.create_policy(without_pretrained(load_spec(args.preset, overrides))).to(device)
     if args.channels_last:
         policy = policy.to(memory_format=torch.channels_last)
-    optimizer = torch.optim.Adam(policy.trainable_parameters(), lr=1e-4)
+    if args.activation_checkpointing and args.mode == "train":
+        memory.apply_activation_checkpointing(policy, args.activation_checkpointing)
+    params = policy.trainable_parameters()
+    if args.adam_impl == "default":  # torch's choice: for-loop on CPU, foreach on CUDA
+        optimizer = torch.optim.Adam(params, lr=1e-4)
+    elif args.optimizer_in_backward:
+        optimizer = memory.OptimizerInBackward(params, 1e-4, args.adam_impl)
+    else:
+        optimizer = memory.make_adam(params, 1e-4, args.adam_impl)
     batch = make_batch(policy.goal_kind, args.batch, device)
     goal = batch.get("goal")
 
@@ -106,6 +118,8 @@ def run_one(args) -> dict:
         "channels_last": args.channels_last, "threads": torch.get_num_threads(), "device": device_name(device),
         "torch": torch.__version__, "cliport": cliport.__version__, "overrides": overrides,
         "retain_freed_memory": args.retain_freed_memory,
+        "activation_checkpointing": args.activation_checkpointing, "adam_impl": args.adam_impl,
+        "optimizer_in_backward": args.optimizer_in_backward, "joint_backward": args.joint_backward,
     }
     def train_pass():
         with autocast():
@@ -120,14 +134,26 @@ def run_one(args) -> dict:
         for it in range(args.warmup + args.iters):
             start = time.perf_counter()
             optimizer.zero_grad(set_to_none=True)
-            with autocast():
-                pick_loss, t_pf = timed(lambda: policy.pick.loss(batch["image"], goal, batch["pick"], batch["pick_theta"]))
-            _, t_pb = timed(pick_loss.backward)
-            with autocast():
-                place_loss, t_qf = timed(lambda: policy.place.loss(batch["image"], goal, batch["place"],
-                                                                   batch["place_theta"], pivot=batch["pick"]))
-            _, t_qb = timed(place_loss.backward)
+            if args.joint_backward:
+                # As cliport.train does: both heads' losses in one graph, one backward (the
+                # activations of both heads are kept together); the split is forward / backward.
+                with autocast():
+                    out, t_pf = timed(lambda: policy(batch))
+                pick_loss, place_loss, t_qf = out["pick"], out["place"], 0.0
+                _, t_pb = timed(out["total"].float().backward)
+                t_qb = 0.0
+            else:
+                with autocast():
+                    pick_loss, t_pf = timed(lambda: policy.pick.loss(batch["image"], goal, batch["pick"],
+                                                                     batch["pick_theta"]))
+                _, t_pb = timed(pick_loss.backward)
+                with autocast():
+                    place_loss, t_qf = timed(lambda: policy.place.loss(batch["image"], goal, batch["place"],
+                                                                       batch["place_theta"], pivot=batch["pick"]))
+                _, t_qb = timed(place_loss.backward)
             _, t_s = timed(lambda: optimizer.step())
+            if args.zero_grad_after_step:
+                optimizer.zero_grad(set_to_none=True)
             total = time.perf_counter() - start
             losses.append(float(pick_loss) + float(place_loss))
             if it >= args.warmup:
@@ -216,12 +242,24 @@ def main() -> None:
     parser.add_argument("--set", action="append", help="dotted spec override (repeatable)")
     parser.add_argument("--retain-freed-memory", action="store_true",
                         help="as the cliport command does: glibc keeps freed blocks (cliport.allocator)")
+    parser.add_argument("--activation-checkpointing", choices=list(memory.CHECKPOINT_LEVELS), default=None,
+                        help="train with the streams (or their blocks) checkpointed (cliport.memory)")
+    parser.add_argument("--adam-impl", choices=["default", *memory.ADAM_IMPLS], default="default",
+                        help="Adam's implementation; default: torch's own choice (for-loop on CPU)")
+    parser.add_argument("--optimizer-in-backward", action="store_true",
+                        help="Adam applied per parameter inside the backward pass (needs --adam-impl other than default)")
+    parser.add_argument("--joint-backward", action="store_true",
+                        help="one backward of the total loss, as cliport.train does (default: one per head)")
+    parser.add_argument("--zero-grad-after-step", action="store_true",
+                        help="free the gradients right after the step, as cliport.train does")
     parser.add_argument("--profile", type=int, default=0, metavar="K",
                         help="also profile one more pass and report the K operators with the most self time")
     parser.add_argument("--one", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--preset", help=argparse.SUPPRESS)
     parser.add_argument("--mode", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.optimizer_in_backward and args.adam_impl == "default":
+        parser.error("--optimizer-in-backward needs --adam-impl for-loop, foreach or fused")
     if args.one:
         args.batch = args.batch[0]
         print(json.dumps(run_one(args)), flush=True)
@@ -239,6 +277,9 @@ def main() -> None:
                 cmd += ["--channels-last"] * args.channels_last + ["--floor"] * args.floor
                 cmd += ["--profile", str(args.profile)] if args.profile else []
                 cmd += ["--retain-freed-memory"] * args.retain_freed_memory
+                cmd += ["--activation-checkpointing", args.activation_checkpointing] if args.activation_checkpointing else []
+                cmd += ["--adam-impl", args.adam_impl] + ["--optimizer-in-backward"] * args.optimizer_in_backward
+                cmd += ["--joint-backward"] * args.joint_backward + ["--zero-grad-after-step"] * args.zero_grad_after_step
                 for item in args.set or []:
                     cmd += ["--set", item]
                 proc = subprocess.run(cmd, capture_output=True, text=True)

@@ -24,6 +24,7 @@ from typing import Sequence
 import torch
 
 from cliport import checkpoint as ckpt
+from cliport import memory
 
 # torch.optim imports torch._dynamo (and with it triton) on the first optimizer. Importing triton
 # after PyBullet's EGL renderer plugin is loaded crashes the process (a segfault in `import triton`,
@@ -321,7 +322,9 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
           save_steps: Sequence[int] | None = None, amp: str | None = None, workers: int = 0,
           device: str | None = None, progress: bool = True, log_every: int = 1,
           resume_every: int | None = 1000, sampler=None, stop_after: int | None = None,
-          channels_last: bool = False, keep_optimizer: str = "last", memory_check: bool = True) -> TrainResult:
+          channels_last: bool = False, keep_optimizer: str = "last", memory_check: bool = True,
+          activation_checkpointing: str | None = None, adam_impl: str | None = None,
+          optimizer_in_backward: bool = False) -> TrainResult:
     """Train ``preset`` on ``task`` with ``demos`` demonstrations for ``steps`` iterations.
 
     ``batch_size`` is per process; with ``torchrun`` the global batch is ``world * batch_size``.
@@ -337,6 +340,13 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
     newest checkpoint, the one a resume starts from; ``all`` keeps it in every checkpoint.
     ``memory_check`` refuses to start (``MemoryError``) when the available memory cannot hold
     the gradients and Adam moments on top of the weights.
+    ``activation_checkpointing`` (``streams`` or ``blocks``, :mod:`cliport.memory`) recomputes the
+    streams' activations in the backward pass instead of keeping them: less memory, the same
+    losses and gradients, about a forward pass more time. ``adam_impl`` picks Adam's
+    implementation (``for-loop``, ``foreach``, ``fused``; default
+    :data:`cliport.memory.DEFAULT_ADAM_IMPL`); ``optimizer_in_backward`` applies Adam to each
+    parameter as soon as its gradient is ready and frees that gradient (not with ``amp="fp16"``
+    or data-parallel training). All three keep the checkpoint files unchanged.
 
     The task, the data and the spec are checked before any weight is built or any file written.
     """
@@ -355,10 +365,19 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
     global_batch = batch_size * dist_info.world
     spec = _resolve_spec(preset, overrides)
     data_dir = Path(data_dir) if data_dir is not None else run_dir.parent / "data"
+    adam_impl = memory.DEFAULT_ADAM_IMPL if adam_impl is None else adam_impl
+    if adam_impl not in memory.ADAM_IMPLS:
+        raise ValueError(f"adam_impl: expected one of {', '.join(memory.ADAM_IMPLS)}, got {adam_impl!r}")
+    if activation_checkpointing is not None and activation_checkpointing not in memory.CHECKPOINT_LEVELS:
+        raise ValueError(f"activation_checkpointing: expected one of {', '.join(memory.CHECKPOINT_LEVELS)} "
+                         f"or None, got {activation_checkpointing!r}")
+    if optimizer_in_backward:
+        memory.check_in_backward(amp=amp, world=dist_info.world)
     run_args = {"preset": preset if isinstance(preset, str) else None, "task": task, "n_demos": int(demos),
                 "batch_size": int(global_batch), "seed": int(seed), "spec": spec, "steps": int(steps),
                 "data_dir": str(data_dir.resolve()), "amp": amp, "world_size": dist_info.world,
-                "channels_last": bool(channels_last)}
+                "channels_last": bool(channels_last), "activation_checkpointing": activation_checkpointing,
+                "adam_impl": adam_impl, "optimizer_in_backward": bool(optimizer_in_backward)}
     _check_run_args(run_dir, run_args)
     checkpoint_steps = save_steps_for(steps, save_steps)
     if keep_optimizer not in ("last", "all"):
@@ -392,6 +411,8 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
     if channels_last:
         policy.to(memory_format=torch.channels_last)
     policy.train()
+    if activation_checkpointing is not None:
+        memory.apply_activation_checkpointing(policy, activation_checkpointing)
     params = list(policy.trainable_parameters())
     model = policy
     if dist_info.enabled:
@@ -406,10 +427,16 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
     # The original keeps one Adam for the attention (pick) parameters and one for the transport
     # (place) parameters. Adam is per-parameter, and the two sets are disjoint, so a single Adam
     # over both equals the pair exactly.
-    optimizer = torch.optim.Adam(params, lr=LR)
+    if optimizer_in_backward:
+        optimizer = memory.OptimizerInBackward(params, LR, adam_impl)
+    else:
+        optimizer = memory.make_adam(params, LR, adam_impl)
     if state is not None:
         try:
-            optimizer.load_state_dict(loaded["optimizer"])
+            if optimizer_in_backward:
+                optimizer.load_state_dict(loaded["optimizer"])
+            else:  # the saved flags (foreach, fused) give way to this run's choice
+                memory.load_adam_state(optimizer, loaded["optimizer"], adam_impl)
         except (ValueError, KeyError, RuntimeError) as e:
             raise ckpt.CheckpointError(f"{folder / 'optimizer.json'}: does not match the policy ({e})") from None
         torch.set_rng_state(ckpt.torch_rng_from_json(state["rng"]["torch"]))
@@ -451,10 +478,13 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
             if not torch.isfinite(total.detach()):
                 raise FloatingPointError(f"step {step}: the loss is {total.item()} (pick "
                                          f"{losses['pick'].item()}, place {losses['place'].item()})")
+            scaler.scale(total.float()).backward()  # with optimizer_in_backward, this also steps
+            if not optimizer_in_backward:
+                scaler.step(optimizer)
+                scaler.update()
+            # Free the gradients as soon as they are applied, not at the next backward: the
+            # next forward pass then runs without a weights-sized block of stale gradients.
             optimizer.zero_grad(set_to_none=True)
-            scaler.scale(total.float()).backward()
-            scaler.step(optimizer)
-            scaler.update()
             values = torch.stack([losses["pick"].detach().float(), losses["place"].detach().float(),
                                   total.detach().float()])
             if dist_info.enabled:
@@ -528,7 +558,9 @@ def main(argv: list[str] | None = None) -> int:
                     workers=args.workers, device=args.device, progress=not args.no_progress,
                     log_every=args.log_every, resume_every=args.resume_every or None,
                     channels_last=args.channels_last, keep_optimizer=args.keep_optimizer,
-                    memory_check=not args.no_memory_check)
+                    memory_check=not args.no_memory_check,
+                    activation_checkpointing=args.activation_checkpointing, adam_impl=args.adam_impl,
+                    optimizer_in_backward=args.optimizer_in_backward)
     except (SpecError, EpisodeError, ckpt.CheckpointError, FileNotFoundError, ValueError, FloatingPointError) as e:
         print(f"cliport train: error: {e}", file=sys.stderr)
         return 1

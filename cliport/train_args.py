@@ -5,20 +5,25 @@ from __future__ import annotations
 
 import argparse
 
+from cliport.cli_util import add_data_root, add_output, command_parser
+
 __all__ = ["build_parser"]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="cliport train", description="Train a policy from a preset.")
+    p = command_parser(
+        "cliport train", "Train a policy from a preset (resumable: run the same command again to continue).",
+        ["cliport train --preset cliport --task put-block-in-bowl-seen-colors --demos 100 --steps 201000 "
+         "--data data --out runs/cliport-pbib-n100"])
     p.add_argument("--preset", required=True, help="preset name or spec file")
     p.add_argument("--task", required=True, help="task or multi-task group")
-    p.add_argument("--demos", type=int, required=True, help="number of training demonstrations")
+    p.add_argument("--demos", type=int, required=True, metavar="N", help="number of training demonstrations")
     p.add_argument("--steps", type=int, required=True, help="training iterations")
     p.add_argument("--batch-size", type=int, default=1, help="batch per process (default 1, as the paper)")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="spec override (dotted key), repeatable")
-    p.add_argument("--out", required=True, help="run folder")
-    p.add_argument("--data", default=None, help="dataset root (default: RUN/../data)")
+    add_output(p, "run folder: checkpoints, losses, run.json", required=True)
+    add_data_root(p, "the training demos (default: the run folder's parent's data/)", default=None)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--save-steps", type=int, nargs="+", default=None,
                    help="checkpoint steps (default: the paper's, truncated to --steps)")
@@ -32,6 +37,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default=None)
     p.add_argument("--channels-last", action="store_true",
                    help="convolution weights in channels-last memory format (faster on some CPUs and GPUs)")
+    p.add_argument("--activation-checkpointing", nargs="?", const="streams", choices=["streams", "blocks"],
+                   default=None, metavar="{streams,blocks}",
+                   help="recompute the streams' activations in the backward pass instead of keeping them: "
+                        "less memory, the same numbers, slower (alone: one segment per stream; 'blocks': one "
+                        "per residual/U-Net block)")
+    p.add_argument("--adam-impl", choices=["for-loop", "foreach", "fused"], default=None,
+                   help="Adam's implementation (same numbers; default: fused, the least memory)")
+    p.add_argument("--optimizer-in-backward", action="store_true",
+                   help="apply Adam to each parameter as soon as its gradient is ready and free it, so all "
+                        "gradients never exist at once (not with --amp fp16 or several processes)")
     p.add_argument("--no-memory-check", action="store_true",
                    help="start even when the available memory looks too small for the run")
     p.add_argument("--log-every", type=int, default=1)
