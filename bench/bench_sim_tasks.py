@@ -15,7 +15,9 @@ inside tests.
 ``--task-options`` (JSON) replaces task options, e.g. a task's eased ``primitive_options``, to
 measure the oracle without them. The physics options of ``CliportEnv`` (default: the
 environment's own): ``--contact-hold on`` holds the arm where a descent touches something,
-``off`` leaves the motors on the descent's next target (the original pressed on).
+``off`` leaves the motors on the descent's next target (the original pressed on);
+``--tool-mount constraint`` holds the tool to the arm by fixed constraints (the original's),
+``rigid`` makes it links of the robot.
 """
 from __future__ import annotations
 
@@ -68,11 +70,15 @@ def main(argv=None) -> int:
     parser.add_argument("--task-options", default=None, help="JSON object of task options")
     parser.add_argument("--contact-hold", choices=("on", "off"), default=None,
                         help="hold the arm where a descent touches something (default: the environment's)")
+    parser.add_argument("--tool-mount", choices=("rigid", "constraint"), default=None,
+                        help="how the tool is held to the arm (default: the environment's)")
     args = parser.parse_args(argv)
     task_options = json.loads(args.task_options) if args.task_options else None
     physics = {}
     if args.contact_hold is not None:
         physics["contact_hold"] = args.contact_hold == "on"
+    if args.tool_mount is not None:
+        physics["tool_mount"] = args.tool_mount
 
     from cliport import envs
 

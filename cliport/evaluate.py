@@ -30,6 +30,7 @@ from typing import Sequence
 import numpy as np
 
 from cliport import checkpoint as ckpt
+from cliport.errors import CliportError
 
 __all__ = ["EpisodeResult", "run_episode", "evaluate", "evaluate_run", "best_checkpoint",
            "split_seeds", "select_best", "main", "result_path", "summary_path", "dataset_renderer"]
@@ -87,6 +88,35 @@ def dataset_renderer(data_dir: str | os.PathLike, task: str, split: str) -> str:
                       stacklevel=2)
         return "auto"
     return recorded.pop()
+
+
+def dataset_physics(data_dir: str | os.PathLike, task: str, split: str) -> dict:
+    """The simulator physics options (``CliportEnv.physics``) to evaluate ``task``'s ``split``
+    with: the ones recorded in its train split's manifest (what the policy learned from). A
+    ``split`` manifest that records others, or a train manifest that records none (datasets
+    written before the options were recorded were simulated with ``contact_hold=True,
+    tool_mount='rigid'``), gives a loud warning; without a record the environment's defaults
+    are used."""
+    import warnings
+
+    from cliport import data
+
+    found = {}
+    for s in dict.fromkeys(("train", split)):
+        folder = data.dataset_dir(data_dir, task, s)
+        if (folder / "manifest.json").is_file():
+            found[s] = (folder / "manifest.json", data.load_manifest(folder).get("physics"))
+    trained = found.get("train", (None, None))[1]
+    if trained is None:
+        warnings.warn(f"{task}: the training dataset's manifest ({found['train'][0] if 'train' in found else 'none'}) "
+                      "records no physics options; evaluating with the environment's defaults, which may not be the "
+                      "physics the policy was trained on", stacklevel=2)
+        return {}
+    if split in found and found[split][1] is not None and found[split][1] != trained:
+        warnings.warn(f"{task}: the policy was trained on physics {trained!r} ({found['train'][0]}) but the {split} "
+                      f"dataset was simulated with {found[split][1]!r} ({found[split][0]}); evaluating with the "
+                      "training physics", stacklevel=2)
+    return dict(trained)
 
 
 def goal_image(data_dir: str | os.PathLike, task: str, split: str, seed: int) -> np.ndarray:
@@ -182,10 +212,7 @@ def _load_policy(folder: Path, device: str | None):
     # cliport.load checks the weights against their recorded SHA-256.
     ckpt.verify(folder, only=("spec.json",))
     dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        policy = cliport.load(folder, device=dev)
-    except (ValueError, FileNotFoundError, OSError) as e:
-        raise ckpt.CheckpointError(str(e)) from None
+    policy = cliport.load(folder, device=dev)  # its errors name the file; `main` reports them
     policy.eval()
     return policy
 
@@ -206,8 +233,9 @@ def _run_seeds(folder: Path, task: str, split: str, seeds: Sequence[int], data_d
     if policy is None:
         policy = _load_policy(folder, device)
     renderer = dataset_renderer(data_dir, task, split)
+    physics = dataset_physics(data_dir, task, split)  # the training data's simulator physics
     try:  # the dataset's renderer, never silently another one (images differ between renderers)
-        env = envs.make(task, mode=split, renderer=renderer)
+        env = envs.make(task, mode=split, renderer=renderer, **physics)
     except RuntimeError as e:
         raise ValueError(f"{task}: the dataset was rendered with {renderer!r}, which cannot be used here ({e}); "
                          "evaluate where it loads, or with a dataset rendered by an available renderer") from None
@@ -396,15 +424,20 @@ def evaluate_run(run_dir, task: str, val_episodes: int, test_episodes: int, **kw
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="cliport eval", description="Evaluate checkpoints on stored val/test scenes.")
-    p.add_argument("--run", required=True, help="run folder (from cliport train)")
+    from cliport.cli_util import add_data_root, command_parser
+
+    p = command_parser(
+        "cliport eval", "Evaluate checkpoints on stored val/test scenes.",
+        ["cliport eval --run runs/cliport-pbib-n100 --task put-block-in-bowl-seen-colors --split val "
+         "--episodes 100 --checkpoint all --workers 4"])
+    p.add_argument("--run", required=True, metavar="DIR", help="run folder (from cliport train)")
     p.add_argument("--task", required=True)
     p.add_argument("--split", choices=SPLITS, default="val")
-    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--episodes", type=int, default=100, metavar="N", help="episodes to evaluate (default 100)")
     p.add_argument("--checkpoint", default=None,
                    help="best | last | STEP | all (default: best on test, all otherwise)")
     p.add_argument("--workers", type=int, default=1, help="episode worker processes")
-    p.add_argument("--data", default=None, help="dataset root (default: the one the run trained on)")
+    add_data_root(p, "the stored scenes (default: the one the run trained on)", default=None)
     p.add_argument("--device", default=None)
     p.add_argument("--rescore", action="store_true", help="score again even if results exist")
     p.add_argument("--no-progress", action="store_true")
@@ -421,7 +454,7 @@ def main(argv: list[str] | None = None) -> int:
                            workers=args.workers, data_dir=args.data, device=args.device,
                            progress=not args.no_progress, rescore=args.rescore,
                            backend=args.backend, address=args.address, max_retries=args.max_retries)
-    except (ckpt.CheckpointError, FileNotFoundError, ValueError) as e:
+    except (CliportError, OSError, ValueError) as e:
         print(f"cliport eval: {e}", file=sys.stderr)
         return 1
     shown = {k: v for k, v in summary.items() if k != "seeds"}

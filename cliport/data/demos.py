@@ -34,6 +34,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from cliport.errors import CliportError
 from cliport.data.episode import (
     EpisodeError,
     Step,
@@ -73,7 +74,7 @@ DATASET_VERSION = 1
 EnvFactory = Callable[..., Any]
 
 
-class GenerationError(RuntimeError):
+class GenerationError(CliportError, RuntimeError):
     """Demo generation cannot continue (oracle keeps failing, inconsistent folder, bad option)."""
 
 
@@ -199,7 +200,9 @@ def _camera_description(env) -> Any:
 
 
 def _env_description(env, info: dict) -> dict:
-    return {"renderer": to_json(info.get("renderer")), "camera_config": _camera_description(env)}
+    # physics: the simulator's physics options (CliportEnv.physics), recorded like the renderer
+    return {"renderer": to_json(info.get("renderer")), "physics": to_json(info.get("physics")),
+            "camera_config": _camera_description(env)}
 
 
 def _step(obs, info, action, reward, cc, cd) -> Step:
@@ -371,6 +374,7 @@ def _attempt(seed: int, folder: str, cameras: bool, max_actions: int | None) -> 
         "seed": seed,
         "generator_version": GENERATOR_VERSION,
         "renderer": summary["renderer"],
+        "physics": summary.get("physics"),
     }
     path = Path(folder) / "episodes" / episode_filename(seed)
     nbytes = write_episode(path, steps, meta)
@@ -448,6 +452,7 @@ class _Folder:
                 "total_reward": float(meta["total_reward"]),
                 "bytes": p.stat().st_size,
                 "renderer": meta.get("renderer"),
+                "physics": meta.get("physics"),
             }
         self.failures = _read_failures(path / FAILURES)
         for seed in list(self.failures):
@@ -522,6 +527,7 @@ def _write_manifest(folder: _Folder, chosen: list[int], n: int, complete: bool, 
         "success_reward": SUCCESS_REWARD,
         "generator": {"name": "cliport.data.demos", "version": GENERATOR_VERSION},
         "renderer": desc.get("renderer"),
+        "physics": desc.get("physics"),
         "camera_config": desc.get("camera_config"),
         "cameras_stored": cameras,
         "env_options": to_json(env_options, "env_options"),
@@ -555,7 +561,7 @@ def _check_manifest(folder: _Folder, cameras: bool, env_options: dict, n: int) -
     }
     for key, want in checks.items():
         if key in old and old[key] != want:
-            raise GenerationError(f"{path}: field {key!r} is {old[key]!r} but this run asks for {want!r}; use another --out")
+            raise GenerationError(f"{path}: field {key!r} is {old[key]!r} but this run asks for {want!r}; use another --data root")
     if int(old.get("n_requested", 0)) > n and old.get("complete"):
         raise GenerationError(
             f"{path}: the folder already holds a complete dataset of {old['n_requested']} episodes; asked for {n}. "
@@ -563,8 +569,8 @@ def _check_manifest(folder: _Folder, cameras: bool, env_options: dict, n: int) -
         )
     gen = old.get("generator", {}).get("version")
     if gen is not None and gen != GENERATOR_VERSION:
-        raise GenerationError(f"{path}: field 'generator.version' is {gen}, this code writes {GENERATOR_VERSION}; use another --out")
-    return {"renderer": old.get("renderer"), "camera_config": old.get("camera_config")}
+        raise GenerationError(f"{path}: field 'generator.version' is {gen}, this code writes {GENERATOR_VERSION}; use another --data root")
+    return {"renderer": old.get("renderer"), "physics": old.get("physics"), "camera_config": old.get("camera_config")}
 
 
 # --------------------------------------------------------------------------------------------
@@ -616,8 +622,9 @@ def generate(
     try:
         desc = _check_manifest(folder, cameras, env_options, n)
         for s in folder.successes.values():
-            if desc.get("renderer") is None and s.get("renderer") is not None:
-                desc["renderer"] = s["renderer"]
+            for key in ("renderer", "physics"):
+                if desc.get(key) is None and s.get(key) is not None:
+                    desc[key] = s[key]
         before = set(folder.successes)
 
         chosen, next_k, error = _scan_prefix(folder, n, max_consecutive_failures, max_total)
@@ -638,11 +645,18 @@ def generate(
             if got is not None and desc.get("renderer") is not None and got != desc["renderer"]:
                 raise GenerationError(
                     f"{path}: seed {res['seed']} was rendered with {got!r} but the dataset uses {desc['renderer']!r}; "
-                    "renderers must not be mixed within a dataset (pass the same renderer option, or use another --out)"
+                    "renderers must not be mixed within a dataset (pass the same renderer option, or use another --data root)"
+                )
+            got = res.get("physics")
+            if got is not None and desc.get("physics") is not None and got != desc["physics"]:
+                raise GenerationError(
+                    f"{path}: seed {res['seed']} was simulated with physics {got!r} but the dataset uses "
+                    f"{desc['physics']!r}; physics options must not be mixed within a dataset "
+                    "(pass the same env options, or use another --data root)"
                 )
             if res["success"]:
                 folder.successes[res["seed"]] = res
-                for key in ("renderer", "camera_config"):
+                for key in ("renderer", "physics", "camera_config"):
                     if desc.get(key) is None and res.get(key) is not None:
                         desc[key] = res[key]
             else:

@@ -23,7 +23,7 @@ from pybullet_utils import bullet_client
 
 from ..geometry import BOUNDS, IMAGE_SHAPE, TASK_BOUNDS, pix_to_xyz
 from . import assets, cameras, footprint, heightmap
-from .grippers import END_EFFECTORS
+from .grippers import END_EFFECTORS, TOOL_MOUNTS, robot_urdf
 from .primitives import PRIMITIVES
 from .robot import UR5
 from .task import SceneError, Task
@@ -89,7 +89,9 @@ class CliportEnv(gym.Env):
     Physics options (recorded in ``info["physics"]``, and so with every dataset):
     ``contact_hold`` True commands the arm's current joint angles when a descent touches
     something; False (the original) leaves the motors on the descent's next target until the
-    next motion.
+    next motion. ``tool_mount`` 'rigid' makes the suction cup or spatula links of the robot
+    URDF; 'constraint' (the original) loads them as separate bodies held to the flange by fixed
+    constraints with the original's maximum forces (see ``grippers``).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
@@ -97,7 +99,7 @@ class CliportEnv(gym.Env):
     def __init__(self, task: str | type[Task], mode: str = "train", *, render_mode: str | None = "rgb_array",
                  renderer: str = "auto", record_cameras: bool = False, hz: int | None = None,
                  settle_steps: int = 2400, max_reset_attempts: int = 10, task_options: dict | None = None,
-                 contact_hold: bool = True):
+                 contact_hold: bool = True, tool_mount: str = "rigid"):
         from .tasks import get_task
 
         if render_mode not in (None, "rgb_array"):
@@ -106,6 +108,8 @@ class CliportEnv(gym.Env):
             raise ValueError(f"renderer must be one of {RENDERERS}, got {renderer!r}")
         if not isinstance(contact_hold, (bool, np.bool_)):
             raise TypeError(f"contact_hold must be True or False, got {contact_hold!r}")
+        if tool_mount not in TOOL_MOUNTS:
+            raise ValueError(f"tool_mount must be one of {TOOL_MOUNTS}, got {tool_mount!r}")
         if isinstance(task, str):
             self.task_id = task
             self._task_cls, base_options = get_task(task)
@@ -123,6 +127,7 @@ class CliportEnv(gym.Env):
         self.settle_steps = int(settle_steps)
         self.max_reset_attempts = int(max_reset_attempts)
         self.contact_hold = bool(contact_hold)
+        self.tool_mount = str(tool_mount)
         rows, cols = IMAGE_SHAPE
         self.observation_space = spaces.Dict(
             {
@@ -163,7 +168,7 @@ class CliportEnv(gym.Env):
     @property
     def physics(self) -> dict[str, Any]:
         """The physics options this environment simulates with (recorded with datasets)."""
-        return {"contact_hold": self.contact_hold}
+        return {"contact_hold": self.contact_hold, "tool_mount": self.tool_mount}
 
     # -- set-up -------------------------------------------------------------------------------
 
@@ -202,8 +207,8 @@ class CliportEnv(gym.Env):
         ee_cls = END_EFFECTORS.get(self.task.ee)
         if ee_cls is None:
             raise ValueError(f"task {self.task_id!r}: unknown end effector {self.task.ee!r}; known: {sorted(END_EFFECTORS)}")
-        self.robot = UR5(c, assets.path(ee_cls.urdf))
-        self.ee = ee_cls(c, self.robot, lambda: self.obj_ids["rigid"])
+        self.robot = UR5(c, assets.path(robot_urdf(ee_cls, self.tool_mount)))
+        self.ee = ee_cls(c, self.robot, lambda: self.obj_ids["rigid"], mount=self.tool_mount)
         self.task.reset(self, rng)
 
     # -- API used by tasks -----------------------------------------------------------------------
