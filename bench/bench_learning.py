@@ -26,15 +26,18 @@ import torch
 
 from _machine import device_name
 
+from cliport.cli_util import add_data_root, add_output
+
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--preset", nargs="+", default=["transporter"])
     p.add_argument("--task", required=True)
-    p.add_argument("--demos", type=int, nargs="+", default=[1, 10])
+    p.add_argument("--demos", type=int, nargs="+", default=[1, 10], metavar="N",
+                   help="training demonstrations, one run per count (default 1 10)")
     p.add_argument("--steps", type=int, required=True)
     p.add_argument("--save-steps", type=int, nargs="+", required=True)
-    p.add_argument("--episodes", type=int, default=20, help="val episodes per checkpoint")
+    p.add_argument("--episodes", type=int, default=20, metavar="N", help="val episodes per checkpoint")
     p.add_argument("--split", default="val", choices=["val", "test", "train"])
     p.add_argument("--set", dest="sets", action="append", default=[], help="spec override for every preset")
     p.add_argument("--set-cliport", dest="sets_cliport", action="append", default=[],
@@ -44,8 +47,9 @@ def main(argv=None) -> int:
     p.add_argument("--batch-size", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None)
-    p.add_argument("--out", default="bench-runs/learning")
-    p.add_argument("--data", default=None, help="dataset root (default OUT/data)")
+    add_output(p, "output folder: a run folder per preset and demo count, the combined plot "
+                  "(default %(default)s)", default="bench-runs/learning")
+    add_data_root(p, "where the demos go and are reused from (default: OUT/data)", default=None)
     p.add_argument("--name", default=None, help="file name of the combined plot (default from task)")
     args = p.parse_args(argv)
     if args.threads:

@@ -23,7 +23,6 @@ mean and spread over seeds, as in the paper), ``cells.csv`` (one line per cell a
 """
 from __future__ import annotations
 
-import argparse
 import copy
 import csv
 import io
@@ -38,6 +37,7 @@ import yaml
 
 from cliport import checkpoint as ckpt
 from cliport import train as _train  # noqa: F401  (imports torch._dynamo before any simulator; see train.py)
+from cliport.errors import CliportError
 
 __all__ = ["Table", "load_table", "run_table", "write_outputs", "main", "TableError"]
 
@@ -49,7 +49,7 @@ EVAL_KEYS = {"val_episodes", "test_episodes", "workers"}
 DATA_KEYS = {"train", "val", "test", "workers"}
 
 
-class TableError(ValueError):
+class TableError(CliportError, ValueError):
     """A table file is invalid; the message names the file and the field."""
 
 
@@ -447,11 +447,16 @@ def write_outputs(table: Table, cells: list[dict], out: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="cliport ablate", description="Run a table of experiments end to end.")
+    from cliport.cli_util import add_data_root, add_output, command_parser
+
+    p = command_parser("cliport ablate", "Run a table of experiments end to end: generate the missing demos, "
+                       "train, validate, test, and write the table (resumable: run it again to continue).",
+                       ["cliport ablate ablations/table1_language.yaml --scale small --out results/table1-small"])
     p.add_argument("table", help="table file (ablations/*.yaml)")
     p.add_argument("--scale", default=None, help="a scale from the file's 'scales' block, e.g. small")
-    p.add_argument("--out", default=None, help="output folder (default: ablate-<name>[-<scale>])")
-    p.add_argument("--data", default=None, help="dataset root (default: OUT/data)")
+    add_output(p, "output folder: a run folder per cell, table.md, table.csv, average.png "
+                  "(default: ablate-<name>[-<scale>])", default=None)
+    add_data_root(p, "where the demos go and are reused from (default: OUT/data)", default=None)
     p.add_argument("--no-progress", action="store_true")
     from cliport.backends import add_arguments as add_backend_arguments
 

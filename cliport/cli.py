@@ -7,6 +7,7 @@ import os
 import sys
 
 from cliport.allocator import ENV_OPT_OUT, retain_freed_memory
+from cliport.cli_util import FLAG_CONVENTIONS, example_epilog
 
 # name -> ("module:function", one-line help). Each function takes argv (list[str]) and returns an exit code.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -38,6 +39,15 @@ class _DropRandomInitNotice:
         return "initialized randomly" not in record.getMessage()
 
 
+#: The workflow in four commands, at the end of ``cliport --help``.
+EPILOG = example_epilog(
+    "cliport demos --task put-block-in-bowl-seen-colors --split train --episodes 10 --data data",
+    "cliport demos --task put-block-in-bowl-seen-colors --split val --episodes 20 --data data",
+    "cliport train --preset cliport --task put-block-in-bowl-seen-colors --demos 10 --steps 1000 --data data "
+    "--out runs/pbib-n10",
+    "cliport eval --run runs/pbib-n10 --task put-block-in-bowl-seen-colors --split val --episodes 20",
+)
+
 #: Commands that run the simulator: PyBullet is imported up front with its banner silenced.
 SIMULATOR_COMMANDS = frozenset({"tasks", "demos", "eval", "ablate", "show", "quickstart"})
 
@@ -59,6 +69,8 @@ def _usage() -> str:
     width = max(len(n) for n in COMMANDS)
     lines = ["usage: cliport COMMAND [ARGS]", "", "commands:"]
     lines += [f"  {name:<{width}}  {help_}" for name, (_, help_) in COMMANDS.items()]
+    lines += ["", FLAG_CONVENTIONS, "", "`cliport COMMAND --help`: the command's flags and an example.", "",
+              EPILOG]
     return "\n".join(lines)
 
 

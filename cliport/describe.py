@@ -1,7 +1,6 @@
 """``cliport describe PRESET``: the resolved spec and parameter counts per head, offline."""
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import tempfile
@@ -79,7 +78,9 @@ def main(argv: list[str]) -> int:
     from cliport.registry import SpecError
     from cliport.specs import dump_spec
 
-    parser = argparse.ArgumentParser(prog="cliport describe", description=__doc__)
+    from cliport.cli_util import command_parser
+
+    parser = command_parser("cliport describe", __doc__, ["cliport describe cliport --set place.crop_size=48"])
     parser.add_argument("preset", help="preset name or spec file")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="dotted override, e.g. place.crop_size=48 (repeatable)")
@@ -104,7 +105,9 @@ def main(argv: list[str]) -> int:
 def presets_main(argv: list[str]) -> int:
     import cliport
 
-    parser = argparse.ArgumentParser(prog="cliport presets", description="list presets and components")
+    from cliport.cli_util import command_parser
+
+    parser = command_parser("cliport presets", "list presets and components", ["cliport presets"])
     parser.parse_args(argv)
     print("presets:")
     for name in cliport.list_presets():

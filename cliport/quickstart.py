@@ -13,11 +13,12 @@ and far more time than the default. Figures: ``bench/README.md``.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
 from pathlib import Path
+
+from cliport.cli_util import add_data_root, add_output, command_parser
 
 __all__ = ["main", "CPU_RECIPE", "QUICKSTART_OVERRIDES", "cpu_has_fast_bf16"]
 
@@ -67,14 +68,18 @@ def _table(rows: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="cliport quickstart", description=__doc__.splitlines()[0])
-    p.add_argument("--out", default="cliport-quickstart", help="output folder")
+    p = command_parser("cliport quickstart", __doc__.splitlines()[0],
+                       ["cliport quickstart --demos 5 --steps 120 --episodes 10 --out cliport-quickstart"])
+    add_output(p, "output folder: a run folder per method, table.md, learning.png, affordances.png "
+                  "(default %(default)s)", default="cliport-quickstart")
+    add_data_root(p, "where the demos go and are reused from (default: OUT/data)", default=None)
     p.add_argument("--task", default=TASK, help="task of the Transporter (default %(default)s)")
     p.add_argument("--language-task", default=LANGUAGE_TASK, help="task of the language-conditioned methods")
-    p.add_argument("--demos", type=int, default=5, help="training demonstrations")
+    p.add_argument("--demos", type=int, default=5, metavar="N", help="training demonstrations (default %(default)s)")
     p.add_argument("--steps", type=int, default=120, help="training iterations per method")
     p.add_argument("--batch-size", type=int, default=1)
-    p.add_argument("--episodes", type=int, default=10, help="val and test episodes")
+    p.add_argument("--episodes", type=int, default=10, metavar="N",
+                   help="val and test episodes each (default %(default)s)")
     p.add_argument("--workers", type=int, default=1, help="demo generation workers")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--methods", nargs="+", default=["transporter"])
@@ -93,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
 
     start = time.perf_counter()
     out = Path(args.out)
-    data_dir = out / "data"
+    data_dir = Path(args.data) if args.data is not None else out / "data"
     amp = "bf16" if cpu_has_fast_bf16() and not torch.cuda.is_available() else None
     recipe = [] if args.paper_numerics else CPU_RECIPE
     progress = not args.no_progress

@@ -12,7 +12,6 @@
 """
 from __future__ import annotations
 
-import argparse
 import io
 import sys
 from pathlib import Path
@@ -20,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from cliport import checkpoint as ckpt
+from cliport.errors import CliportError
 
 __all__ = ["affordance_figure", "save_affordances", "rollout_frames", "save_video", "show", "main",
            "gallery_sheet", "save_gallery", "gallery_main", "top_view"]
@@ -319,9 +319,11 @@ def save_gallery(out: str | Path, **kwargs) -> list[dict]:
 
 
 def gallery_main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="cliport show gallery",
-                                description="One contact sheet with the first observation of every task variant.")
-    p.add_argument("--out", required=True, help="PNG file")
+    from cliport.cli_util import add_output, command_parser
+
+    p = command_parser("cliport show gallery", "One contact sheet with the first observation of every task variant.",
+                       ["cliport show gallery --out gallery.png --split val --seed 1"])
+    add_output(p, "the contact sheet to write (a .png file)", metavar="FILE", required=True)
     p.add_argument("--tasks", nargs="*", default=None, help="task ids (default: every registered task)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--split", choices=["train", "val", "test"], default="val", help="env mode of the scenes")
@@ -345,23 +347,28 @@ def main(argv: list[str] | None = None) -> int:
         argv = sys.argv[1:]
     if argv and argv[0] == "gallery":
         return gallery_main(argv[1:])
-    p = argparse.ArgumentParser(prog="cliport show", description="Draw affordance heatmaps or an episode video "
-                                "(`cliport show gallery --help`: the first observation of every task).")
-    p.add_argument("--run", required=True)
+    from cliport.cli_util import add_data_root, add_output, command_parser
+
+    p = command_parser("cliport show", "Draw affordance heatmaps or an episode video "
+                       "(`cliport show gallery --help`: the first observation of every task).",
+                       ["cliport show --run runs/cliport-pbib-n100 --checkpoint best --task put-block-in-bowl-seen-colors "
+                        "--seed 10001 --out affordances.png --video episode.mp4"])
+    p.add_argument("--run", required=True, metavar="DIR", help="run folder (from cliport train)")
     p.add_argument("--checkpoint", default="last", help="last | best | STEP")
     p.add_argument("--task", required=True)
     p.add_argument("--seed", type=int, required=True, help="scene seed")
     p.add_argument("--split", choices=["train", "val", "test"], default="test", help="env mode of the scene")
     p.add_argument("--instruction", default=None, help="replace the task's instruction")
-    p.add_argument("--out", default=None, help="affordance picture (PNG)")
-    p.add_argument("--video", default=None, help="rollout video (.mp4 or .gif)")
-    p.add_argument("--data", default=None)
+    add_output(p, "the affordance picture to write (a .png file)", metavar="FILE", default=None)
+    p.add_argument("--video", default=None, metavar="FILE", help="the rollout video to write (.mp4 or .gif)")
+    add_data_root(p, "the stored goal images of image-goal policies (default: the one the run trained on)",
+                  default=None)
     p.add_argument("--device", default=None)
     args = p.parse_args(argv)
     try:
         res = show(args.run, args.task, args.seed, args.out, args.video, args.checkpoint, args.instruction,
                    args.split, args.data, args.device)
-    except (ckpt.CheckpointError, FileNotFoundError, ValueError) as e:
+    except (CliportError, OSError, ValueError) as e:
         print(f"cliport show: {e}", file=sys.stderr)
         return 1
     print(res)

@@ -1,4 +1,5 @@
 import os
+import sys
 
 import pytest
 
@@ -34,3 +35,19 @@ def _return_freed_memory():
         ctypes.CDLL("libc.so.6").malloc_trim(0)
     except (OSError, AttributeError):  # pragma: no cover - not glibc
         pass
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    """A local Ray with 2 CPUs for the tests of one module (skipped where Ray is not installed);
+    its workers import the test helpers and the library from this process's path."""
+    ray = pytest.importorskip("ray")
+    started = not ray.is_initialized()
+    if started:
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False,
+                 object_store_memory=200 * 1024 * 1024,
+                 runtime_env={"env_vars": {"PYTHONPATH": os.pathsep.join(p for p in sys.path if p and os.path.isdir(p)),
+                                           "OMP_NUM_THREADS": "1"}})
+    yield ray
+    if started:
+        ray.shutdown()

@@ -63,7 +63,7 @@ def test_the_command_drops_open_clips_random_init_notice_only(monkeypatch, caplo
 def test_demos_console_holds_the_progress_bar_and_the_result_only(tmp_path):
     """No PyBullet or EGL banner on stdout or stderr: only tqdm's bar and the JSON report."""
     res = subprocess.run([sys.executable, "-m", "cliport", "demos", "--task", TASK, "--split", "val",
-                          "--n", "1", "--out", str(tmp_path)], capture_output=True, text=True, cwd=ROOT,
+                          "--episodes", "1", "--data", str(tmp_path)], capture_output=True, text=True, cwd=ROOT,
                          env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=600)
     assert res.returncode == 0, res.stderr
     lines = res.stdout.strip().splitlines()
@@ -76,8 +76,8 @@ def test_demos_console_holds_the_progress_bar_and_the_result_only(tmp_path):
 def test_misspelled_task_is_refused_before_any_attempt(tmp_path, capsys):
     from cliport.data.cli import demos_main
 
-    rc = demos_main(["--task", "put-block-in-bowl-seen-color", "--split", "train", "--n", "2",
-                     "--out", str(tmp_path), "--no-progress"])
+    rc = demos_main(["--task", "put-block-in-bowl-seen-color", "--split", "train", "--episodes", "2",
+                     "--data", str(tmp_path), "--no-progress"])
     assert rc == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "did you mean 'put-block-in-bowl-seen-colors'" in err[0]

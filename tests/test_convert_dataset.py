@@ -216,7 +216,7 @@ def test_the_command_and_a_data_root_of_several_folders(source, tmp_path, capsys
     linked_copy(source / f"{TASK}-train", root / f"{TASK}-train")
     write_original(root / f"{TASK}-val", 3, 0, episode_data(4))
     out = tmp_path / "data"
-    assert convert_main(["original-dataset", str(root), "--out", str(out), "--renderer", "tiny", "--no-progress"]) == 0
+    assert convert_main(["original-dataset", str(root), "--data", str(out), "--renderer", "tiny", "--no-progress"]) == 0
     printed = capsys.readouterr().out
     assert f"{TASK}-train" in printed and f"{TASK}-val" in printed
     from cliport import evaluate
@@ -317,6 +317,27 @@ def test_layout_and_content_errors_name_the_file(tmp_path, problem):
         import re
 
         assert re.search(match, str(err.value))
+
+
+def _files(root: Path) -> dict:
+    return {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file() and p.name != ".lock"}
+
+
+def test_ray_backend_gives_the_same_files_and_the_command_takes_it(source, tmp_path, local_ray, capsys):
+    local, remote = tmp_path / "local", tmp_path / "ray"
+    convert_original_dataset(source, local, workers=1)
+    convert_original_dataset(source, remote, workers=2, backend="ray")
+    a, b = _files(local), _files(remote)
+    assert len(a) == 3 and a.keys() == b.keys()
+    for rel in a:
+        assert a[rel] == b[rel], rel
+    assert main([str(source), "--data", str(tmp_path / "cli"), "--backend", "ray",
+                 "--no-progress"]) == 0
+    assert _files(tmp_path / "cli") == a
+    with pytest.raises(SystemExit):
+        main([str(source), "--data", str(tmp_path / "x"), "--backend", "spark"])
+    with pytest.raises(ValueError, match="backend must be one of"):
+        convert_original_dataset(source, tmp_path / "y", backend="spark")
 
 
 @pytest.mark.slow

@@ -173,14 +173,14 @@ def test_cameras_stored_only_when_asked(tmp_path):
 
 
 def test_cli_generates_and_resumes(tmp_path, capsys):
-    args = ["--task", TASK, "--split", "val", "--n", "3", "--out", str(tmp_path), "--no-progress",
+    args = ["--task", TASK, "--split", "val", "--episodes", "3", "--data", str(tmp_path), "--no-progress",
             "--env-factory", "helpers:fake_env_factory"]
     assert demos_main(args) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["episodes"] == 3 and out["new"] == 3
     assert demos_main(args) == 0
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["attempts"] == 0
-    bad = ["--task", TASK, "--split", "train", "--n", "2", "--out", str(tmp_path / "x"), "--no-progress",
+    bad = ["--task", TASK, "--split", "train", "--episodes", "2", "--data", str(tmp_path / "x"), "--no-progress",
            "--env-factory", "helpers:fake_env_factory", "--env-option", "fail_all=true",
            "--max-consecutive-failures", "3"]
     assert demos_main(bad) == 1

@@ -16,18 +16,6 @@ sys.path.insert(0, str(Path(__file__).parent))
 from helpers import fake_env_factory  # noqa: E402,F401  (importable by the Ray workers too)
 
 
-@pytest.fixture(scope="module")
-def local_ray():
-    started = not ray.is_initialized()
-    if started:
-        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False,
-                 runtime_env={"env_vars": {"PYTHONPATH": os.pathsep.join(p for p in sys.path if p and os.path.isdir(p)),
-                                           "OMP_NUM_THREADS": "1"}})
-    yield
-    if started:
-        ray.shutdown()
-
-
 _STATE = {}
 
 
@@ -98,7 +86,7 @@ def test_demos_on_ray_are_byte_identical_to_the_local_pool(local_ray, tmp_path):
 def test_the_cli_flags(tmp_path, capsys):
     from cliport.data.cli import demos_main
 
-    assert demos_main(["--task", "fake-task", "--split", "val", "--n", "3", "--out", str(tmp_path), "--workers", "2",
+    assert demos_main(["--task", "fake-task", "--split", "val", "--episodes", "3", "--data", str(tmp_path), "--workers", "2",
                        "--env-factory", "helpers:fake_env_factory", "--backend", "ray",
                        "--no-progress"]) == 0
     assert '"episodes": 3' in capsys.readouterr().out

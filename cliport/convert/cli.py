@@ -4,10 +4,17 @@ from __future__ import annotations
 import importlib
 import sys
 
+from cliport.cli_util import example_epilog
+
 KINDS = {
     "original-checkpoint": ("cliport.convert.checkpoint:main", "a released CLIPort .ckpt -> a run folder"),
     "original-dataset": ("cliport.convert.dataset:main", "an original CLIPort dataset folder (or data root) -> dataset folders"),
 }
+
+EPILOG = example_epilog(
+    "cliport convert original-checkpoint steps=400000.ckpt --out runs/released-cliport --data data",
+    "cliport convert original-dataset original_data --data data --workers 4",
+)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -15,6 +22,7 @@ def main(argv: list[str] | None = None) -> int:
     if not argv or argv[0] in ("-h", "--help", "help") or argv[0] not in KINDS:
         lines = ["usage: cliport convert KIND ARGS", "", "kinds:"]
         lines += [f"  {k:<20} {h}" for k, (_, h) in KINDS.items()]
+        lines += ["", "`cliport convert KIND --help`: the kind's flags and an example.", "", EPILOG]
         ok = bool(argv) and argv[0] in ("-h", "--help", "help")
         print("\n".join(lines), file=sys.stdout if ok else sys.stderr)
         return 0 if ok else 2

@@ -41,7 +41,8 @@ several) into ``OUT/<task>-<mode>/`` folders that ``cliport train``, ``cliport e
 Converting again resumes: an episode whose output file reads back whole and records the same
 source files (names and sizes) and options is kept; anything else is converted again. A folder
 that ``cliport demos`` made is never written into. ``workers > 1`` converts episodes in a
-process pool; the files are the same whatever the number of workers.
+process pool (``backend="ray"``, ``--backend ray``: on a Ray cluster); the files are the same
+whatever the number of workers and the backend.
 """
 from __future__ import annotations
 
@@ -73,6 +74,7 @@ from cliport.data.demos import (
     seed_index,
 )
 from cliport.data.episode import EpisodeError, Step, atomic_write_json, read_episode, to_json, write_episode
+from cliport.errors import CliportError
 from cliport.geometry import BOUNDS, IMAGE_SHAPE, PIXEL_SIZE
 
 __all__ = [
@@ -435,7 +437,7 @@ class _Output:
         self.records: dict[int, dict] = {}
         self.report = DatasetReport(source=source, path=path, task=task, split=split, n_episodes=len(episodes))
         if path.resolve() == source.resolve():
-            raise ConversionError(f"{path}: the output folder is the source folder; pass another --out")
+            raise ConversionError(f"{path}: the output folder is the source folder; pass another --data root")
         (path / "episodes").mkdir(parents=True, exist_ok=True)
         self._lock = lock_folder(self.path, ConversionError,
                                  "another conversion or demo generation is writing to this folder")
@@ -458,17 +460,17 @@ class _Output:
             raise ConversionError(f"{mpath}: invalid JSON ({err}); remove it to convert into this folder") from None
         if not isinstance(old, dict) or not isinstance(old.get("converted_from"), dict):
             raise ConversionError(f"{mpath}: this folder holds a dataset that was not converted from the original "
-                                  f"code (`cliport demos` made it?); it is not written into, use another --out")
+                                  f"code (`cliport demos` made it?); it is not written into, use another --data root")
         checks = {"task": self.task, "split": self.split, "renderer": self.options["renderer"],
                   "cameras_stored": self.options["cameras"]}
         for key, want in checks.items():
             if old.get(key) != want:
                 raise ConversionError(f"{mpath}: field {key!r} is {old.get(key)!r} but this run asks for {want!r}; "
-                                      f"use another --out, or the same options")
+                                      f"use another --data root, or the same options")
         bp = old["converted_from"].get("back_projection")
         if bp != self.options["back_projection"]:
             raise ConversionError(f"{mpath}: field 'converted_from.back_projection' is {bp!r} but this run asks for "
-                                  f"{self.options['back_projection']!r}; use another --out, or the same options")
+                                  f"{self.options['back_projection']!r}; use another --data root, or the same options")
 
     def _clean(self) -> None:
         """Remove what an interrupted write left, and converted episodes whose source is gone;
@@ -486,7 +488,7 @@ class _Output:
                 converted = True  # unreadable, in a folder of converted episodes: a damaged one of ours
             if not converted:
                 raise ConversionError(f"{p}: an episode that was not converted from the original code; "
-                                      f"this folder is not written into, use another --out")
+                                      f"this folder is not written into, use another --data root")
             if _seed_from_filename(p.name) not in wanted:
                 p.unlink()
 
@@ -559,7 +561,8 @@ def _task_warning(task: str) -> str | None:
 
 def convert_original_dataset(src: str | os.PathLike, out: str | os.PathLike, *, workers: int = 1,
                              cameras: bool = False, renderer: str | None = None, back_projection: str | None = None,
-                             progress: bool = False) -> list[DatasetReport]:
+                             progress: bool = False, backend: str = "local", address: str | None = None,
+                             max_retries: int = 2) -> list[DatasetReport]:
     """Convert the original dataset folder ``src`` (or every ``<task>-<mode>`` folder of the
     data root ``src``) into ``out/<task>-<mode>/`` (see the module docstring).
 
@@ -569,6 +572,8 @@ def convert_original_dataset(src: str | os.PathLike, out: str | os.PathLike, *, 
     ``back_projection`` (``tiny``, ``egl`` or ``original``). Raises :class:`ConversionError`
     naming the files when any episode could not be converted (the others are written, and the
     manifest says the folder is incomplete).
+    ``backend="ray"`` converts the episodes on Ray workers (``address``, ``max_retries``: see
+    :mod:`cliport.backends`), even with ``workers=1``; the written files are the same.
     """
     from cliport.data.demos import quiet_simulator_import
 
@@ -577,6 +582,10 @@ def convert_original_dataset(src: str | os.PathLike, out: str | os.PathLike, *, 
 
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
+    from cliport.backends import BACKENDS
+
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     if renderer is not None and renderer not in SAMPLE_OFFSETS:
         raise ValueError(f"renderer must be one of {sorted(SAMPLE_OFFSETS)} or None (unknown), got {renderer!r}")
     back_projection = back_projection or renderer or DEFAULT_BACK_PROJECTION
@@ -593,7 +602,7 @@ def convert_original_dataset(src: str | os.PathLike, out: str | os.PathLike, *, 
                 outputs[-1].report.warnings.append(warning)
         jobs = [(o, {"folder": str(e.folder), "stem": e.stem, "index": e.index, "seed": e.seed, "task": o.task,
                      "split": o.split, "out": str(o.path), **options}) for o in outputs for e in o.episodes]
-        _run(jobs, workers, progress)
+        _run(jobs, workers, progress, backend=backend, address=address, max_retries=max_retries)
         for o in outputs:
             o.write_manifest(final=True)
     finally:
@@ -608,7 +617,8 @@ def convert_original_dataset(src: str | os.PathLike, out: str | os.PathLike, *, 
     return reports
 
 
-def _run(jobs: list[tuple[_Output, dict]], workers: int, progress: bool) -> None:
+def _run(jobs: list[tuple[_Output, dict]], workers: int, progress: bool, *, backend: str = "local",
+         address: str | None = None, max_retries: int = 2) -> None:
     bar = None
     if progress:
         from tqdm import tqdm
@@ -625,14 +635,15 @@ def _run(jobs: list[tuple[_Output, dict]], workers: int, progress: bool) -> None
             last_write[id(output)] = time.monotonic()
 
     try:
-        if workers == 1 or len(jobs) <= 1:
+        if backend == "local" and (workers == 1 or len(jobs) <= 1):
             for output, job in jobs:
                 done(output, _convert_one(job))
             return
         from cliport import backends
 
-        with backends.executor("local", min(workers, len(jobs)), initializer=_worker_init,
-                               initargs=(os.getpid(),)) as pool:
+        parent = os.getpid() if backends.watches_parent(backend) else None
+        with backends.executor(backend, max(1, min(workers, len(jobs))), initializer=_worker_init,
+                               initargs=(parent,), address=address, max_retries=max_retries) as pool:
             futures = {pool.submit(_convert_one, job): output for output, job in jobs}
             try:
                 for fut in cf.as_completed(futures):
@@ -650,13 +661,17 @@ def _run(jobs: list[tuple[_Output, dict]], workers: int, progress: bool) -> None
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="cliport convert original-dataset",
-        description="convert a dataset made with the original CLIPort code (a <task>-<mode>/ folder with "
-                    "color/ depth/ action/ reward/ info/, or a data root holding several) into dataset folders "
-                    "OUT/<task>-<mode>/ (parallel, resumable: run the same command again to continue)")
+    from cliport.cli_util import add_data_root, command_parser
+
+    p = command_parser(
+        "cliport convert original-dataset",
+        "convert a dataset made with the original CLIPort code (a <task>-<mode>/ folder with "
+        "color/ depth/ action/ reward/ info/, or a data root holding several) into dataset folders "
+        "ROOT/<task>-<mode>/ (parallel, resumable: run the same command again to continue)",
+        ["cliport convert original-dataset original_data --data data --workers 4"])
     p.add_argument("src", help="an original dataset folder <task>-<mode>/, or a data root holding several")
-    p.add_argument("--out", required=True, help="data root to write OUT/<task>-<mode>/ into")
+    add_data_root(p, "the converted datasets go to ROOT/<task>-<mode>/", required=True)
+    p.deprecate("--out", "--data")
     p.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
     p.add_argument("--cameras", action="store_true", help="also keep the raw camera images in the episodes")
     p.add_argument("--renderer", choices=("tiny", "egl"), default=None,
@@ -667,16 +682,20 @@ def build_parser() -> argparse.ArgumentParser:
                         "or the original's rule (original: reproduces the original's heightmaps); default: "
                         "--renderer, else tiny")
     p.add_argument("--no-progress", action="store_true")
+    from cliport.backends import add_arguments as add_backend_arguments
+
+    add_backend_arguments(p)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        reports = convert_original_dataset(args.src, args.out, workers=args.workers, cameras=args.cameras,
+        reports = convert_original_dataset(args.src, args.data, workers=args.workers, cameras=args.cameras,
                                            renderer=args.renderer, back_projection=args.back_projection,
-                                           progress=not args.no_progress)
-    except (ConversionError, DamagedFileError, UnsafePickleError, EpisodeError, FileNotFoundError, ValueError) as err:
+                                           progress=not args.no_progress, backend=args.backend,
+                                           address=args.address, max_retries=args.max_retries)
+    except (CliportError, FileNotFoundError, ValueError) as err:
         print(f"cliport convert: {err}", file=sys.stderr)
         return 1
     for r in reports:
@@ -688,5 +707,5 @@ def main(argv: list[str] | None = None) -> int:
         print("note: the manifests record no renderer (pass --renderer if you know it: the unmodified original code "
               "rendered with TinyRenderer, --renderer tiny); cliport eval warns and uses its default one",
               file=sys.stderr)
-    print(f"check the result with: cliport data verify {args.out}")
+    print(f"check the result with: cliport data verify {args.data}")
     return 0

@@ -5,6 +5,8 @@ import argparse
 import json
 import sys
 
+from cliport.cli_util import add_data_root, add_subcommand, command_parser
+
 
 def _parse_option(text: str) -> tuple[str, object]:
     key, sep, value = text.partition("=")
@@ -17,15 +19,19 @@ def _parse_option(text: str) -> tuple[str, object]:
 
 
 def demos_main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(
-        prog="cliport demos",
-        description="Generate oracle demonstrations into OUT/<task>-<split>/ (parallel, resumable: "
-        "rerun the same command to continue an interrupted run).",
+    parser = command_parser(
+        "cliport demos",
+        "Generate oracle demonstrations into ROOT/<task>-<split>/ (parallel, resumable: rerun the same "
+        "command to continue an interrupted run, or with a larger --episodes to add episodes).",
+        ["cliport demos --task put-block-in-bowl-seen-colors --split train --episodes 100 --data data --workers 4"],
     )
     parser.add_argument("--task", required=True, help="task name, e.g. put-block-in-bowl-seen-colors")
     parser.add_argument("--split", required=True, choices=("train", "val", "test"))
-    parser.add_argument("--n", type=int, required=True, help="number of successful episodes to save")
-    parser.add_argument("--out", required=True, help="data root; the dataset goes to OUT/<task>-<split>")
+    parser.add_argument("--episodes", type=int, required=True, metavar="N",
+                        help="number of successful episodes the dataset holds when done")
+    add_data_root(parser, "the dataset goes to ROOT/<task>-<split>/", required=True)
+    parser.deprecate("--n", "--episodes")
+    parser.deprecate("--out", "--data")
     parser.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
     parser.add_argument("--cameras", action="store_true", help="also store the raw camera images")
     parser.add_argument("--max-consecutive-failures", type=int, default=50)
@@ -46,8 +52,8 @@ def demos_main(argv: list[str]) -> int:
         rep = generate(
             args.task,
             args.split,
-            args.n,
-            args.out,
+            args.episodes,
+            args.data,
             workers=args.workers,
             cameras=args.cameras,
             env_options=dict(args.env_option),
@@ -66,12 +72,16 @@ def demos_main(argv: list[str]) -> int:
 
 
 def data_main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="cliport data", description="Inspect or verify dataset folders.")
+    parser = command_parser(
+        "cliport data", "Inspect or verify dataset folders.",
+        ["cliport data verify data", "cliport data info data/put-block-in-bowl-seen-colors-train"])
     sub = parser.add_subparsers(dest="cmd", required=True)
-    p_verify = sub.add_parser("verify", help="read every episode and check it against the manifest")
+    p_verify = add_subcommand(sub, "verify", "read every episode and check it against the manifest",
+                              ["cliport data verify data/put-block-in-bowl-seen-colors-val"])
     p_verify.add_argument("dir", help="a dataset folder, or a data root holding several")
-    p_info = sub.add_parser("info", help="summarise a dataset folder (or every folder of a data root)")
-    p_info.add_argument("dir")
+    p_info = add_subcommand(sub, "info", "summarise a dataset folder (or every folder of a data root)",
+                            ["cliport data info data"])
+    p_info.add_argument("dir", help="a dataset folder, or a data root holding several")
     args = parser.parse_args(argv)
 
     from cliport.data.episode import EpisodeError

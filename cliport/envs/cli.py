@@ -1,12 +1,14 @@
 """``cliport tasks``: list the simulated tasks."""
 from __future__ import annotations
 
-import argparse
 import json
+
+from cliport.cli_util import command_parser
 
 
 def main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="cliport tasks", description="List the simulated tasks with their settings.")
+    parser = command_parser("cliport tasks", "List the simulated tasks with their settings.",
+                            ["cliport tasks --json"])
     parser.add_argument("--json", action="store_true", help="one JSON object per line instead of a table")
     args = parser.parse_args(argv)
     from .tasks import get_task, list_tasks
