@@ -92,11 +92,11 @@ def dataset_renderer(data_dir: str | os.PathLike, task: str, split: str) -> str:
 
 def dataset_physics(data_dir: str | os.PathLike, task: str, split: str) -> dict:
     """The simulator physics options (``CliportEnv.physics``) to evaluate ``task``'s ``split``
-    with: the ones recorded in its train split's manifest (what the policy learned from). A
-    ``split`` manifest that records others, or a train manifest that records none (datasets
-    written before the options were recorded were simulated with ``contact_hold=True,
-    tool_mount='rigid'``), gives a loud warning; without a record the environment's defaults
-    are used."""
+    with: the ones recorded in its train split's manifest (what the policy learned from;
+    converted original datasets record the original's). A ``split`` manifest that records
+    others, or a train manifest that records none (datasets written before the options were
+    recorded were simulated with ``contact_hold=True, tool_mount='rigid'``), gives a loud
+    warning; without a record the task's defaults are used."""
     import warnings
 
     from cliport import data

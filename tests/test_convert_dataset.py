@@ -125,6 +125,7 @@ def test_convert_keeps_everything_and_fuses_with_the_library(source, tmp_path):
     assert manifest["seeds"] == [0, 4] and manifest["complete"] and manifest["n_episodes"] == 2
     assert manifest["renderer"] is None  # unknown: cliport eval warns and uses its default renderer
     assert manifest["converted_from"]["renderer"] == "original"
+    assert manifest["physics"] == {"contact_hold": False, "tool_mount": "constraint"}  # the original's
     assert manifest["converted_from"]["back_projection"] == "tiny"
     assert [c["sample_offset"] for c in manifest["camera_config"]] == [[0.0, 1.0]] * 3
     assert [c["zrange"] for c in manifest["camera_config"]] == [[0.01, 10.0]] * 3

@@ -32,15 +32,21 @@ def test_hold_decides_what_the_motors_are_commanded_after_contact(client, hold):
     ee = grippers.Suction(client, robot, lambda: [])
     down = (np.array([0.5, 0.0, 0.05]), np.array([0.0, 0.0, 0.0, 1.0]))
     assert robot.movep(down, max_steps=3000).ok
+    sent = []
+    drive = robot.drive
+    robot.drive = lambda joints: (sent.append(np.array(joints, dtype=np.float64)), drive(joints))
     res = robot.move_line(down, offset(down, -0.06), step_length=0.0005, ik_every=2, stop=ee.detect_contact,
                           hold=hold)
     assert res.ok and res.stopped
+    line_target = sent[-2] if hold else sent[-1]  # with the hold, the last command is the hold's
+    assert np.abs(line_target - robot.joint_positions()).max() > 1e-6  # the arm had not reached it
     if hold:
+        np.testing.assert_array_equal(robot.command, sent[-1])
         np.testing.assert_allclose(robot.command, robot.joint_positions(), atol=1e-12)
     else:
-        # the original pressed on: the motors keep the descent's last target, not the angles the
-        # contact stopped the arm at
-        assert np.abs(robot.command - robot.joint_positions()).max() > 1e-4
+        # the original pressed on: the motors keep the descent's last target, not the angles
+        # the contact stopped the arm at
+        np.testing.assert_array_equal(robot.command, line_target)
 
 
 def test_the_hold_leaves_the_oracle_trajectory_unchanged():
@@ -65,6 +71,25 @@ def test_options_are_checked():
         envs.make("block-insertion", renderer="tiny", tool_mount="glued")
     with pytest.raises(TypeError, match="contact_hold"):
         envs.make("block-insertion", renderer="tiny", contact_hold="yes")
+
+
+def test_the_defaults_are_the_originals_physics_except_where_a_task_needs_other():
+    from cliport.envs.environment import ORIGINAL_PHYSICS
+
+    assert ORIGINAL_PHYSICS == {"contact_hold": False, "tool_mount": "constraint"}
+    for task, want in [("block-insertion", ORIGINAL_PHYSICS), ("separating-piles-seen-colors", ORIGINAL_PHYSICS),
+                       ("align-rope", {"contact_hold": False, "tool_mount": "rigid"}),
+                       ("manipulating-rope", {"contact_hold": False, "tool_mount": "rigid"})]:
+        env = envs.make(task, renderer="tiny")
+        try:
+            assert env.physics == want, task
+        finally:
+            env.close()
+    env = envs.make("align-rope", renderer="tiny", tool_mount="constraint", contact_hold=True)
+    try:  # an explicit option wins over the task's
+        assert env.physics == {"contact_hold": True, "tool_mount": "constraint"}
+    finally:
+        env.close()
 
 
 def test_constraint_mount_suction_is_separate_bodies_held_as_the_original(client):

@@ -503,6 +503,8 @@ class _Output:
             self.report.n_converted += 1
 
     def write_manifest(self, final: bool) -> None:
+        from cliport.envs.environment import ORIGINAL_PHYSICS
+
         seeds = sorted(self.records)
         self.report.seeds = seeds
         complete = final and self.report.complete
@@ -519,6 +521,7 @@ class _Output:
             "success_reward": SUCCESS_REWARD,
             "generator": GENERATOR,
             "renderer": self.options["renderer"],
+            "physics": dict(ORIGINAL_PHYSICS),  # the original code simulated them: cliport eval uses the same
             "converted_from": {
                 "format": _SOURCE_FORMAT,
                 "path": str(self.source.resolve()),

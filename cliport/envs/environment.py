@@ -77,6 +77,12 @@ def pixel_action(pick_pixel, place_pixel, height: np.ndarray, pick_theta: float 
     return {"pick": one(pick_pixel, pick_theta), "place": one(place_pixel, place_theta)}
 
 
+#: The physics of the original code: descents that touch something keep pressing toward their
+#: next target, and the tool is separate bodies held to the flange by constraints. A task's
+#: ``physics`` attribute overrides these where its oracle needs it (see docs/deviations.md).
+ORIGINAL_PHYSICS: dict[str, Any] = {"contact_hold": False, "tool_mount": "constraint"}
+
+
 class CliportEnv(gym.Env):
     """Language-conditioned tabletop pick-and-place (see the module docstring).
 
@@ -91,7 +97,9 @@ class CliportEnv(gym.Env):
     something; False (the original) leaves the motors on the descent's next target until the
     next motion. ``tool_mount`` 'rigid' makes the suction cup or spatula links of the robot
     URDF; 'constraint' (the original) loads them as separate bodies held to the flange by fixed
-    constraints with the original's maximum forces (see ``grippers``).
+    constraints with the original's maximum forces (see ``grippers``). ``None`` (the default)
+    takes the task's own: the original's (:data:`ORIGINAL_PHYSICS`) unless the task's
+    ``physics`` attribute eases one for its oracle (the rope tasks keep the rigid tool).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
@@ -99,17 +107,17 @@ class CliportEnv(gym.Env):
     def __init__(self, task: str | type[Task], mode: str = "train", *, render_mode: str | None = "rgb_array",
                  renderer: str = "auto", record_cameras: bool = False, hz: int | None = None,
                  settle_steps: int = 2400, max_reset_attempts: int = 10, task_options: dict | None = None,
-                 contact_hold: bool = True, tool_mount: str = "rigid"):
+                 contact_hold: bool | None = None, tool_mount: str | None = None):
         from .tasks import get_task
 
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be 'rgb_array' or None, got {render_mode!r}")
         if renderer not in RENDERERS:
             raise ValueError(f"renderer must be one of {RENDERERS}, got {renderer!r}")
-        if not isinstance(contact_hold, (bool, np.bool_)):
-            raise TypeError(f"contact_hold must be True or False, got {contact_hold!r}")
-        if tool_mount not in TOOL_MOUNTS:
-            raise ValueError(f"tool_mount must be one of {TOOL_MOUNTS}, got {tool_mount!r}")
+        if contact_hold is not None and not isinstance(contact_hold, (bool, np.bool_)):
+            raise TypeError(f"contact_hold must be True, False or None (the task's), got {contact_hold!r}")
+        if tool_mount is not None and tool_mount not in TOOL_MOUNTS:
+            raise ValueError(f"tool_mount must be one of {TOOL_MOUNTS} or None (the task's), got {tool_mount!r}")
         if isinstance(task, str):
             self.task_id = task
             self._task_cls, base_options = get_task(task)
@@ -126,8 +134,12 @@ class CliportEnv(gym.Env):
         self.hz = int(hz or self.task.hz)
         self.settle_steps = int(settle_steps)
         self.max_reset_attempts = int(max_reset_attempts)
-        self.contact_hold = bool(contact_hold)
-        self.tool_mount = str(tool_mount)
+        physics = {**ORIGINAL_PHYSICS, **self.task.physics}
+        self.contact_hold = bool(physics["contact_hold"] if contact_hold is None else contact_hold)
+        self.tool_mount = str(physics["tool_mount"] if tool_mount is None else tool_mount)
+        if self.tool_mount not in TOOL_MOUNTS:
+            raise ValueError(f"task {self.task_id!r}: physics tool_mount must be one of {TOOL_MOUNTS}, "
+                             f"got {self.tool_mount!r}")
         rows, cols = IMAGE_SHAPE
         self.observation_space = spaces.Dict(
             {

@@ -212,6 +212,9 @@ class Task:
     #: erode the oracle's pick mask by one pixel before sampling (falls back to the full mask
     #: when erosion leaves nothing); ``False`` samples the whole mask as the original did
     erode_pick_mask: bool = True
+    #: physics options this task's oracle needs instead of the original's
+    #: (``environment.ORIGINAL_PHYSICS``): ``contact_hold``, ``tool_mount``
+    physics: dict = {}
 
     def __init__(self, mode: str = "train", **options):
         if mode not in MODES:

@@ -55,6 +55,12 @@ class AlignRope(Task):
     #: core's descent; the oracle solved 2/2 train seeds (0, 1) both so and with an extra 0.1 mm
     #: per step final descent (``descent_step=0.0001``), so that easing is not used
     primitive_options = {"height": 0.02, "speed": 0.001}
+    #: the rigid tool: with the original's constraint-held suction head the oracle solved 1/5
+    #: train seeds (0-4) of align-rope and of manipulating-rope (a held bead's place descent
+    #: reached the floor target without a contact: the head gave way), 5/5 each with the rigid
+    #: tool (`bench/bench_sim_tasks.py --tasks align-rope manipulating-rope --episodes 5
+    #: --tool-mount constraint|rigid`); the contact hold made no difference
+    physics = {"tool_mount": "rigid"}
     template = "align the rope from {direction}"
     completion = "done aligning the rope."
     #: color of the 18 middle beads (the two end beads stay white)
