@@ -19,16 +19,14 @@ from typing import Annotated
 import torch
 from torch import nn
 
-from cliport.features import TextFeatures
 from cliport.registry import TEXT_ENCODERS, Range
 
+from .hf_tokens import TransformersText
 from .shared import (
     FrozenHolder,
     LRUCache,
     Ref,
     WeightsNotFoundError,
-    cached_rows,
-    check_texts,
     seeded_init,
     shared_model,
     source_id,
@@ -130,17 +128,8 @@ def load_bert_tokenizer(tokenizer: str):
         return tok
 
 
-def _mean_pool(hidden: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    weights = mask.to(hidden.dtype).unsqueeze(-1)
-    return (hidden * weights).sum(dim=1) / weights.sum(dim=1).clamp_min(1.0)
-
-
-def _pad_stack(rows: list[torch.Tensor], value=0) -> torch.Tensor:
-    return torch.nn.utils.rnn.pad_sequence(rows, batch_first=True, padding_value=value)
-
-
 @TEXT_ENCODERS.register("distilbert")
-class DistilBert(FrozenHolder):
+class DistilBert(TransformersText, FrozenHolder):
     """DistilBERT + mean pooling + trainable projection: ``sentence [B, projection]``,
     ``tokens [B, T, 768]``, ``mask [B, T]``. Frozen: the pooled features of each distinct string
     are computed once per device and shared; the projection runs after the cache lookup."""
@@ -183,65 +172,15 @@ class DistilBert(FrozenHolder):
     def device(self) -> torch.device:
         return self.projection.weight.device
 
-    def _tokenize_uncached(self, texts: list[str]) -> list[tuple]:
-        rows = []
-        for text in texts:
-            ids = self.tokenizer(text, add_special_tokens=True)["input_ids"]
-            if len(ids) > self.max_length:
-                raise ValueError(
-                    f"instruction is {len(ids)} tokens long, longer than DistilBERT's {self.max_length}: {text!r}"
-                )
-            if max(ids) >= self.vocab_size:
-                raise ValueError(
-                    f"tokenizer {self.tokenizer_source!r} produced token id {max(ids)} but the model's vocabulary "
-                    f"has {self.vocab_size} entries: tokenizer and weights do not match"
-                )
-            rows.append((torch.tensor(ids, dtype=torch.long),))
-        return rows
+    #: the sentence vector: the mean over every real token, as the original
+    pooling = "mean"
+    model_label = "DistilBERT"
 
-    def tokenize(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
-        """(input ids [B, T], attention mask [B, T] bool), padded to the longest, on the CPU."""
-        texts = check_texts(texts, type(self).__name__)
-        rows = cached_rows(self._ids, texts, self._tokenize_uncached)
-        ids = [r[0] for r in rows]
-        lengths = torch.tensor([len(i) for i in ids])
-        padded = _pad_stack(ids, self.tokenizer.pad_token_id or 0)
-        mask = torch.arange(padded.shape[1])[None, :] < lengths[:, None]
-        return padded, mask
+    def _trainable_net(self) -> nn.Module:
+        return self.bert
 
-    def _run(self, bert: nn.Module, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        ids, mask = self.tokenize(texts)
-        device = next(bert.parameters()).device
-        ids, mask = ids.to(device), mask.to(device)
-        hidden = bert(input_ids=ids, attention_mask=mask.long()).last_hidden_state.float()
-        return _mean_pool(hidden, mask), hidden, mask
-
-    def _encode_uncached(self, texts: list[str]) -> list[tuple]:
-        """Per-string (pooled [768], tokens [T, 768], mask [T]) from the frozen model."""
-        with torch.no_grad():
-            pooled, hidden, mask = self._run(self.shared, texts)
-        rows = []
-        for i in range(len(texts)):
-            n = int(mask[i].sum())
-            rows.append((pooled[i].clone(), hidden[i, :n].clone(), mask[i, :n].clone()))
-        return rows
-
-    def encode(self, texts: list[str]) -> TextFeatures:
-        texts = check_texts(texts, type(self).__name__)
-        if not texts:
-            device = self.device
-            return TextFeatures(torch.zeros(0, self.dim, device=device), torch.zeros(0, 0, self.token_dim, device=device),
-                                torch.zeros(0, 0, dtype=torch.bool, device=device))
-        if self.frozen:
-            cache = self.shared_entry.cache(f"distilbert:{self._tokenizer_id}")
-            rows = cached_rows(cache, texts, self._encode_uncached)
-            pooled = torch.stack([r[0] for r in rows])
-            tokens = _pad_stack([r[1] for r in rows])
-            mask = _pad_stack([r[2] for r in rows], False)
-        else:
-            pooled, tokens, mask = self._run(self.bert, texts)
-        sentence = self.projection(pooled.to(self.projection.weight.dtype))
-        return TextFeatures(sentence.float(), tokens, mask)
+    def _features_key(self) -> str:
+        return f"distilbert:{self._tokenizer_id}"
 
     def extra_repr(self) -> str:
         return f"weights={self.weights!r}, tokenizer={self.tokenizer_source!r}, frozen={self.frozen}"

@@ -23,18 +23,16 @@ from typing import Annotated, Literal
 import torch
 from torch import nn
 
-from cliport.features import TextFeatures
 from cliport.registry import TEXT_ENCODERS, Range, SpecError, join_path
 
 from .backbone import report_once
 from .clip import _hf_cache_dir
+from .hf_tokens import TransformersText
 from .shared import (
     FrozenHolder,
     LRUCache,
     Ref,
     WeightsNotFoundError,
-    cached_rows,
-    check_texts,
     seeded_init,
     shared_model,
     source_id,
@@ -154,22 +152,8 @@ def _hidden_size(config) -> int:
     raise ValueError(f"cannot tell the hidden size of a {type(config).__name__}")
 
 
-def _pool(hidden: torch.Tensor, mask: torch.Tensor, pooling: str) -> torch.Tensor:
-    if pooling == "cls":
-        return hidden[:, 0]
-    if pooling == "eos":
-        last = mask.long().sum(dim=1).clamp_min(1) - 1
-        return hidden[torch.arange(hidden.shape[0], device=hidden.device), last]
-    weights = mask.to(hidden.dtype).unsqueeze(-1)
-    return (hidden * weights).sum(dim=1) / weights.sum(dim=1).clamp_min(1.0)
-
-
-def _pad(rows: list[torch.Tensor], value=0) -> torch.Tensor:
-    return torch.nn.utils.rnn.pad_sequence(rows, batch_first=True, padding_value=value)
-
-
 @TEXT_ENCODERS.register("hf_text")
-class HFText(FrozenHolder):
+class HFText(TransformersText, FrozenHolder):
     """A transformers text encoder: ``sentence [B, dim]`` (pooled, optionally projected),
     ``tokens [B, T, hidden]``, ``mask [B, T]`` (true on real tokens). Frozen: the pooled and token
     features of each distinct string are computed once per device and shared."""
@@ -224,61 +208,15 @@ class HFText(FrozenHolder):
             return self.shared_entry.device
         return next(self.net.parameters()).device
 
-    def _tokenize_uncached(self, texts: list[str]) -> list[tuple]:
-        rows = []
-        for text in texts:
-            ids = self.tokenizer(text, add_special_tokens=True)["input_ids"]
-            if self.max_length is not None and len(ids) > self.max_length:
-                raise ValueError(f"instruction is {len(ids)} tokens long, longer than {self.model_name}'s "
-                                 f"{self.max_length}: {text!r}")
-            if self.vocab_size is not None and ids and max(ids) >= self.vocab_size:
-                raise ValueError(f"tokenizer {self.tokenizer_source!r} produced token id {max(ids)} but the model's "
-                                 f"vocabulary has {self.vocab_size} entries: tokenizer and model do not match")
-            rows.append((torch.tensor(ids, dtype=torch.long),))
-        return rows
+    @property
+    def model_label(self) -> str:
+        return self.model_name
 
-    def tokenize(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
-        """(ids [B, T], mask [B, T] bool), right-padded to the longest, on the CPU."""
-        texts = check_texts(texts, type(self).__name__)
-        rows = cached_rows(self._ids, texts, self._tokenize_uncached)
-        ids = [r[0] for r in rows]
-        lengths = torch.tensor([len(i) for i in ids])
-        padded = _pad(ids, self.tokenizer.pad_token_id or 0)
-        mask = torch.arange(padded.shape[1])[None, :] < lengths[:, None]
-        return padded, mask
+    def _trainable_net(self) -> nn.Module:
+        return self.net
 
-    def _run(self, net: nn.Module, texts: list[str]):
-        ids, mask = self.tokenize(texts)
-        device = next(net.parameters()).device
-        ids, mask = ids.to(device), mask.to(device)
-        hidden = net(input_ids=ids, attention_mask=mask.long()).last_hidden_state.float()
-        return _pool(hidden, mask, self.pooling), hidden, mask
-
-    def _encode_uncached(self, texts: list[str]) -> list[tuple]:
-        with torch.no_grad():
-            pooled, hidden, mask = self._run(self.shared, texts)
-        rows = []
-        for i in range(len(texts)):
-            n = int(mask[i].sum())
-            rows.append((pooled[i].clone(), hidden[i, :n].clone(), mask[i, :n].clone()))
-        return rows
-
-    def encode(self, texts: list[str]) -> TextFeatures:
-        texts = check_texts(texts, type(self).__name__)
-        device = self.projection.weight.device if self.projection is not None else self.device
-        if not texts:
-            return TextFeatures(torch.zeros(0, self.dim, device=device), torch.zeros(0, 0, self.token_dim, device=device),
-                                torch.zeros(0, 0, dtype=torch.bool, device=device))
-        if self.frozen:
-            cache = self.shared_entry.cache(f"hf_text:{self.pooling}:{source_id(self.tokenizer_source)}")
-            rows = cached_rows(cache, texts, self._encode_uncached)
-            pooled = torch.stack([r[0] for r in rows])
-            tokens, mask = _pad([r[1] for r in rows]), _pad([r[2] for r in rows], False)
-        else:
-            pooled, tokens, mask = self._run(self.net, texts)
-        if self.projection is not None:
-            pooled = self.projection(pooled.to(self.projection.weight.dtype))
-        return TextFeatures(pooled.float(), tokens, mask)
+    def _features_key(self) -> str:
+        return f"hf_text:{self.pooling}:{source_id(self.tokenizer_source)}"
 
     def extra_repr(self) -> str:
         return (f"model={self.model_name!r}, weights={self.weights!r}, pooling={self.pooling!r}, "
