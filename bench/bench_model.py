@@ -100,6 +100,7 @@ def run_one(args) -> dict:
         optimizer = memory.make_adam(params, 1e-4, args.adam_impl)
     batch = make_batch(policy.goal_kind, args.batch, device)
     goal = batch.get("goal")
+    build_memory = peak_memory_bytes(device)  # libraries, weights and the batch, before any pass
 
     def autocast():
         if dtype is None:
@@ -120,6 +121,8 @@ def run_one(args) -> dict:
         "retain_freed_memory": args.retain_freed_memory,
         "activation_checkpointing": args.activation_checkpointing, "adam_impl": args.adam_impl,
         "optimizer_in_backward": args.optimizer_in_backward, "joint_backward": args.joint_backward,
+        "peak_memory_after_build_bytes": build_memory,
+        "malloc_env": {k: v for k, v in os.environ.items() if k.startswith("MALLOC_")},
     }
     def train_pass():
         with autocast():
