@@ -163,7 +163,8 @@ class RayExecutor(cf.Executor):
         with self._lock:
             while self._queue and self._idle:
                 job = self._queue.popleft()
-                if not job.future.set_running_or_notify_cancel():
+                # A retried job's future is already running; a fresh one may have been cancelled.
+                if job.attempts == 0 and not job.future.set_running_or_notify_cancel():
                     continue  # cancelled while queued
                 actor = self._idle.pop()
                 ref = actor.run.remote(job.fn, job.args, job.kwargs)
@@ -171,9 +172,9 @@ class RayExecutor(cf.Executor):
 
     def _loop(self) -> None:
         ray = self._ray
-        from ray.exceptions import ActorDiedError, RayActorError, RayTaskError, WorkerCrashedError
-
-        lost = (RayActorError, ActorDiedError, WorkerCrashedError)
+        errors = ray.exceptions
+        lost = (errors.RayActorError, errors.ActorDiedError, errors.WorkerCrashedError)
+        RayTaskError = errors.RayTaskError
         try:
             while True:
                 self._dispatch()

@@ -1,4 +1,5 @@
-"""The Ray backend on a local 2-CPU Ray: same outputs as the local pool, bounded retries."""
+"""The Ray backend on a local 2-CPU Ray: same outputs as the local pool (the retry rule after a
+lost worker is tested without Ray, in test_backend_retries.py)."""
 from __future__ import annotations
 
 import hashlib
@@ -30,19 +31,6 @@ def _work(x):
     return (_STATE["tag"], x * x, _STATE["pid"])
 
 
-def _die_once(marker):
-    """Kill this worker the first time (the marker file says it happened), succeed the next."""
-    marker = Path(marker)
-    if not marker.exists():
-        marker.write_text("died")
-        os._exit(1)
-    return "survived"
-
-
-def _always_die(_):
-    os._exit(1)
-
-
 def test_executor_runs_initializer_once_per_worker_and_keeps_order(local_ray):
     with backends.executor("ray", 2, initializer=_init, initargs=("ready",)) as ex:
         out = list(ex.map(_work, range(6)))
@@ -52,14 +40,6 @@ def test_executor_runs_initializer_once_per_worker_and_keeps_order(local_ray):
         with pytest.raises(ValueError, match="boom"):
             ex.submit(_work, "boom").result()
         assert ex.retried == []  # an exception of the work is not a lost worker
-
-
-def test_a_dead_worker_is_retried_then_reported(local_ray, tmp_path):
-    with backends.executor("ray", 2, max_retries=1) as ex:
-        assert ex.submit(_die_once, str(tmp_path / "marker")).result() == "survived"
-        assert len(ex.retried) == 1 and "_die_once" in ex.retried[0]
-        with pytest.raises(backends.WorkerLost, match=r"_always_die.*died 2 times \(retry budget 1\)"):
-            ex.submit(_always_die, 0).result()
 
 
 def _digests(root: Path) -> dict[str, str]:
