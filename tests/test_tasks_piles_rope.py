@@ -490,35 +490,87 @@ def test_rope_square_open_side_between_the_tips(seed):
         env.close()
 
 
-def test_spatula_is_the_originals_and_scrapes_the_table():
-    """Blade 5 cm across the push, 11 cm tall, 5 mm lip whose bottom is 1 cm below the IK target:
-    at the push height (5 mm) the lip touches the table, so no block passes under it."""
+def _lowered_to_push_height(env):
+    """Move the spatula over empty table, then down to the push height; the tip's z there."""
     from cliport.envs.primitives import Push
 
-    env = make("separating-piles-seen-colors", renderer="tiny")
+    robot = env.robot
+    yaw = math.pi / 3
+    rot = np.array([0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)])
+    res = robot.movep((np.array([0.35, 0.35, 0.3]), rot), speed=0.01, step=env.sim_step, max_steps=4000)
+    assert res.ok
+    res = robot.move_line((np.array([0.35, 0.35, 0.3]), rot), (np.array([0.35, 0.35, Push().z]), rot),
+                          step_length=0.004, ik_every=2, step=env.sim_step, max_steps=4000)
+    assert res.ok, res.reason
+    return env.client.getLinkState(robot.id, robot.tip)[0][2]
+
+
+def _tool_boxes_world(env):
+    """(centre, size) in world coordinates of every collision box of the tool body."""
+    c, ee = env.client, env.ee
+    boxes = []
+    for link in range(-1, c.getNumJoints(ee.body)):
+        frame = c.getBasePositionAndOrientation(ee.body) if link == -1 else c.getLinkState(ee.body, link)[:2]
+        for shape in c.getCollisionShapeData(ee.body, link):
+            centre, orn = c.multiplyTransforms(frame[0], frame[1], shape[5], shape[6])
+            axes = np.asarray(c.getMatrixFromQuaternion(orn)).reshape(3, 3)  # columns: the box's axes
+            # the box's extent along the world axes (the tool is upright: each box axis is a world axis)
+            boxes.append((np.asarray(centre), np.abs(axes) @ np.asarray(shape[3])))
+    return boxes
+
+
+def test_rigid_spatula_scrapes_the_table():
+    """tool_mount='rigid': blade 5 cm across the push, 11 cm tall, 5 mm lip whose bottom is 1 cm
+    below the IK target, so at the push height (5 mm) the lip presses on the table."""
+    env = make("separating-piles-seen-colors", renderer="tiny", tool_mount="rigid")
     try:
         env.reset(seed=0)
         robot = env.robot
         shapes = env.client.getCollisionShapeData(robot.id, robot.tip)
         boxes = [(np.asarray(s[5]), np.asarray(s[3])) for s in shapes]
+        assert len(boxes) == 2
         # the tip frame's z points up toward the flange, x along the push
         bottom = min(p[2] - d[2] / 2 for p, d in boxes)
         top = max(p[2] + d[2] / 2 for p, d in boxes)
         assert bottom == pytest.approx(-0.01) and top - bottom == pytest.approx(0.115)
         assert all(d[0] == pytest.approx(0.005) and d[1] == pytest.approx(0.05) for _, d in boxes)
-        # lowered to the push height over empty table, the lip presses on the table plane
-        yaw = math.pi / 3
-        rot = np.array([0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)])
-        push = Push()
-        res = robot.movep((np.array([0.35, 0.35, 0.3]), rot), speed=0.01, step=env.sim_step, max_steps=4000)
-        assert res.ok
-        res = robot.move_line((np.array([0.35, 0.35, 0.3]), rot), (np.array([0.35, 0.35, push.z]), rot),
-                              step_length=0.004, ik_every=2, step=env.sim_step, max_steps=4000)
-        assert res.ok, res.reason
+        tip_z = _lowered_to_push_height(env)
         contacts = env.client.getContactPoints(bodyA=robot.id, bodyB=env.plane_id, linkIndexA=robot.tip)
         assert contacts, "the spatula does not touch the table at the push height"
-        tip_z = env.client.getLinkState(robot.id, robot.tip)[0][2]
         assert tip_z + bottom <= 0.0  # the lip's bottom at or below the table top: no gap under it
+    finally:
+        env.close()
+
+
+def test_constraint_spatula_is_the_originals_and_no_block_passes_under_it():
+    """The default mount (the original's): the spatula body held 1 cm behind the flange, its blade
+    5 mm thick along the push, 5 cm across and 11 cm tall, the 5 mm lip's bottom 5 mm beyond the IK
+    target; lowered to the push height, the gap under the lip is less than half a pile block."""
+    from cliport.envs.tasks.separating_piles import BLOCK_SIZE
+
+    env = make("separating-piles-seen-colors", renderer="tiny")
+    try:
+        env.reset(seed=0)
+        assert env.physics["tool_mount"] == "constraint" and env.ee.tool_ids == (env.ee.body,)
+        boxes = _tool_boxes_world(env)
+        tip_state = env.client.getLinkState(env.robot.id, env.robot.tip)
+        tip = np.asarray(tip_state[0])
+        push = np.asarray(env.client.getMatrixFromQuaternion(tip_state[1])).reshape(3, 3)[:, 0]
+        across = np.cross([0.0, 0.0, 1.0], push)
+        # 5 mm thick along the push (the tip's x), 5 cm across it, 11 cm blade and 5 mm lip tall
+        assert sorted(round(float(d[2]), 4) for _, d in boxes) == [0.005, 0.11]
+        for _, d in boxes:
+            assert float(np.abs(push) @ d) == pytest.approx(0.005, abs=2e-4)
+            assert float(np.abs(across) @ d) == pytest.approx(0.05, abs=2e-4)
+        # the tool hangs straight down: box centres below the tip's x, y
+        assert all(np.linalg.norm(c[:2] - tip[:2]) < 2e-3 for c, _ in boxes)
+        bottom = min(c[2] - d[2] / 2 for c, d in boxes)
+        top = max(c[2] + d[2] / 2 for c, d in boxes)
+        assert bottom - tip[2] == pytest.approx(-0.005, abs=1e-3) and top - bottom == pytest.approx(0.115, abs=1e-4)
+        tip_z = _lowered_to_push_height(env)
+        bottom = min(c[2] - d[2] / 2 for c, d in _tool_boxes_world(env))
+        assert bottom == pytest.approx(tip_z - 0.005, abs=1e-3)
+        assert bottom < min(BLOCK_SIZE) / 2, f"a {min(BLOCK_SIZE)} m block passes under the lip ({bottom:.4f} m)"
     finally:
         env.close()
 
