@@ -213,7 +213,8 @@ def _group_tasks(name: str, split: str) -> list[str]:
     return list(fn(name, split))
 
 
-def _ensure_demos(data_dir: Path, task: str, split: str, n: int, workers: int, parallel: dict | None = None) -> None:
+def _ensure_demos(data_dir: Path, task: str, split: str, n: int, workers: int, parallel: dict | None = None,
+                  progress: bool = True) -> None:
     from cliport import data
 
     have = 0
@@ -223,7 +224,7 @@ def _ensure_demos(data_dir: Path, task: str, split: str, n: int, workers: int, p
         have = 0
     if have < n:
         print(f"[demos] {task} {split}: {have} stored, generating up to {n}", flush=True)
-        data.generate(task, split, n, data_dir, workers=workers, **(parallel or {}))
+        data.generate(task, split, n, data_dir, workers=workers, progress=progress, **(parallel or {}))
 
 
 def _cell_finished(run: Path, task: str) -> bool:
@@ -259,9 +260,9 @@ def run_cell(table: Table, row: Row, task: str, demos: int, seed: int, out: Path
         for t in _group_tasks(train_task, "train"):
             if available is not None and t not in available:
                 raise RuntimeError(f"task not available: {t!r} (in {train_task!r}) is not a task of this simulator")
-            _ensure_demos(data_dir, t, "train", max(int(table.data["train"]), demos), workers, parallel)
-        _ensure_demos(data_dir, task, "val", int(table.data["val"]), workers, parallel)
-        _ensure_demos(data_dir, task, "test", int(table.data["test"]), workers, parallel)
+            _ensure_demos(data_dir, t, "train", max(int(table.data["train"]), demos), workers, parallel, progress)
+        _ensure_demos(data_dir, task, "val", int(table.data["val"]), workers, parallel, progress)
+        _ensure_demos(data_dir, task, "test", int(table.data["test"]), workers, parallel, progress)
         settings = {**table.train, **row.train}
         tr.train(row.preset, train_task, demos, int(settings["steps"]), run,
                  batch_size=int(settings.get("batch_size", 1)), overrides=table.overrides + row.overrides,
