@@ -314,3 +314,46 @@ def test_repeated_objects_at_other_scales_are_drawn_at_their_own_size(task):
     assert counts["egl"].keys() == counts["tiny"].keys()
     for b, t in counts["tiny"].items():
         assert t > 0 and abs(counts["egl"][b] - t) <= 0.25 * t, f"{task}: EGL {counts['egl']}, TinyRenderer {counts['tiny']}"
+
+
+def _body_colours(renderer: str, bodies_of) -> dict:
+    """{key: (chromaticity rgb / sum, mean brightness)} of each body that ``bodies_of(env)``
+    loads into a packing scene emptied of its objects, in the oracle view."""
+    env = make("packing-seen-builtin-objects-seq", mode="val", renderer=renderer)
+    try:
+        env.reset(seed=0)
+        for b in env.obj_ids["rigid"]:
+            env.client.removeBody(b)
+        env.obj_ids["rigid"].clear()
+        bodies = bodies_of(env)
+        color, _, mask = env.get_true_image()
+        out = {}
+        for key, b in bodies.items():
+            c = color[mask == b].astype(np.float64)
+            assert len(c) >= 20, f"{renderer}: {key} covers {len(c)} cells of the oracle view"
+            c = c.mean(axis=0)
+            out[key] = (c / max(c.sum(), 1.0), c.mean())
+        return out
+    finally:
+        env.close()
+
+
+@pytest.mark.skipif("egl" not in RENDERERS, reason="the EGL renderer plugin does not load here")
+def test_every_builtin_object_has_its_colour_under_both_renderers():
+    # A URDF without a material made the EGL plugin tint its mesh with a palette colour of its
+    # own (green soccer balls and dominoes, a cyan-green duck) where TinyRenderer draws white or
+    # the texture: chromaticity 0.23 apart. Lighting differs between the two renderers (EGL
+    # 0.76-1.15 times TinyRenderer's brightness over every body of every task), hue does not
+    # (under 0.005 over every body of every task, val seed 1).
+    from cliport.envs import objects
+
+    def load_all(env):
+        return {name: env.add_object(objects.builtin_object_urdf(name),
+                                     ((0.3 + 0.1 * (i % 5), -0.4 + 0.2 * (i // 5), 0.05), (0, 0, 0, 1)), scale=1.5)
+                for i, name in enumerate(objects.BUILTIN_OBJECT_NAMES)}
+
+    egl, tiny = _body_colours("egl", load_all), _body_colours("tiny", load_all)
+    for name in objects.BUILTIN_OBJECT_NAMES:
+        (ce, be), (ct, bt) = egl[name], tiny[name]
+        assert np.abs(ce - ct).max() < 0.02, f"{name}: chromaticity {ce.round(3)} under EGL, {ct.round(3)} under TinyRenderer"
+        assert 0.7 < be / bt < 1.3, f"{name}: brightness {be:.0f} under EGL, {bt:.0f} under TinyRenderer"

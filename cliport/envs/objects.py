@@ -323,7 +323,9 @@ def _vec(v) -> str:
 
 
 def _urdf(name, visual_geom, collision_geoms, xyz, rpy, color, inertia, rolling: float = 0.0001):
-    mat = f'<material name="object-color"><color rgba="{_vec(color)}"/></material>' if color is not None else ""
+    # An explicit colour always: without one the EGL plugin tints a mesh with its own palette
+    # (green, yellow, ...) where TinyRenderer draws white; white keeps a textured mesh's texture.
+    mat = f'<material name="object-color"><color rgba="{_vec(color if color is not None else (1.0, 1.0, 1.0, 1.0))}"/></material>'
     cols = "".join(
         f'<collision><origin xyz="{_vec(cxyz)}" rpy="{_vec(crpy)}"/><geometry>{g}</geometry></collision>'
         for g, cxyz, crpy in collision_geoms
