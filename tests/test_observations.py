@@ -14,6 +14,7 @@ A new task family joins with one entry in ``FAMILIES``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -357,3 +358,44 @@ def test_every_builtin_object_has_its_colour_under_both_renderers():
         (ce, be), (ct, bt) = egl[name], tiny[name]
         assert np.abs(ce - ct).max() < 0.02, f"{name}: chromaticity {ce.round(3)} under EGL, {ct.round(3)} under TinyRenderer"
         assert 0.7 < be / bt < 1.3, f"{name}: brightness {be:.0f} under EGL, {bt:.0f} under TinyRenderer"
+
+
+#: Cells of the fused colour map where the original's robot (arm at home) casts its shadow on the
+#: table: cells more than 2 gray levels darker than the table's median in at least 80 % of the
+#: original's first observations that see the table there (the 7 observations of
+#: ../shared/reference-observations, TinyRenderer), and the cells at least 3 of them see.
+ORIGINAL_SHADOW = Path(__file__).parent / "data" / "original_robot_shadow.npz"
+
+
+def _table_shadow(color, height):
+    from scipy import ndimage
+
+    free = ndimage.binary_erosion((height > 0) & (height < 0.002), iterations=3)
+    gray = color.astype(np.float64).mean(axis=-1)
+    return free, free & (gray < np.median(gray[free]) - 2)
+
+
+@pytest.mark.parametrize("renderer", RENDERERS)
+def test_the_robot_casts_its_shadow_where_the_originals_falls(renderer):
+    # The EGL plugin's own light stands elsewhere than TinyRenderer's default: before every
+    # render was given TinyRenderer's light direction, 1-5 % of EGL's shadow cells fell in the
+    # original's robot shadow. Measured since: EGL 0.39-0.52 inside, covering 0.29-0.36 of it
+    # (its shadows are harder and offset); TinyRenderer 0.70-0.88 inside, covering 0.75-0.84.
+    ref = np.load(ORIGINAL_SHADOW)
+    shape = tuple(ref["shape"])
+    known = np.unpackbits(ref["known"])[: shape[0] * shape[1]].reshape(shape).astype(bool)
+    original = np.unpackbits(ref["shadow"])[: shape[0] * shape[1]].reshape(shape).astype(bool)
+    inside_min, covered_min = (0.3, 0.2) if renderer == "egl" else (0.6, 0.6)
+    env = make("align-rope", mode="val", renderer=renderer)
+    try:
+        for seed in (1, 3):
+            obs, _ = env.reset(seed=seed)
+            free, ours = _table_shadow(obs["color"], obs["height"])
+            ours &= known
+            inside = (ours & original).sum() / max(ours.sum(), 1)
+            covered = (ours & original).sum() / max((original & free).sum(), 1)
+            assert inside >= inside_min and covered >= covered_min, (
+                f"{renderer}, seed {seed}: {inside:.2f} of our shadow cells lie in the original's robot shadow, "
+                f"covering {covered:.2f} of it")
+    finally:
+        env.close()

@@ -159,6 +159,13 @@ ORACLE = _oracle_camera()
 #: match the rendered segmentation to within 3 of 10,600 cells only with these)
 SAMPLE_OFFSETS = {"egl": (0.5, 0.5), "tiny": (0.0, 1.0)}
 
+#: Direction towards the light, given to every render: TinyRenderer's own default for a z-up
+#: world (what the original's images were lit by), so that the EGL plugin, whose default light
+#: stands elsewhere, casts the robot's shadows where the original's fall. TinyRenderer's images
+#: are unchanged by it; EGL honours the direction only (not the ambient, diffuse or specular
+#: coefficients), so its shadows stay harder than TinyRenderer's.
+LIGHT_DIRECTION = (-50.0, 30.0, 100.0)
+
 
 def for_renderer(camera: Camera, renderer: str) -> Camera:
     """``camera`` with the pixel sample positions of ``renderer`` ('egl' or 'tiny'), so that
@@ -180,6 +187,7 @@ def render(client, camera: Camera, renderer: int, *, segmentation: bool = True, 
     flags = client.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX if segmentation else client.ER_NO_SEGMENTATION_MASK
     _, _, rgba, zbuf, seg = client.getCameraImage(
         width=w, height=h, viewMatrix=view, projectionMatrix=proj, shadow=camera.shadow, flags=flags, renderer=renderer,
+        lightDirection=LIGHT_DIRECTION,
     )
     color = np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)[..., :3].copy()
     zbuf = np.asarray(zbuf, dtype=np.float64).reshape(h, w)
