@@ -7,7 +7,9 @@ family, under every renderer that loads here.
   heightmap (colour differs from the table's); the footprint comes from the body's pose and
   visual geometry (``cliport.envs.footprint``), not from hand-picked pixels;
 * empty heightmap cells in the workspace <= 1 %, and the table region is uniform;
-* the same seed builds the same scene under EGL and TinyRenderer.
+* the same seed builds the same scene under EGL and TinyRenderer;
+* objects keep their colour under both renderers, and the robot's shadow falls where the
+  original's does.
 
 A new task family joins with one entry in ``FAMILIES``.
 """
