@@ -80,6 +80,10 @@ def run_one(args) -> dict:
         from cliport.allocator import retain_freed_memory
 
         retain_freed_memory()
+    if args.return_freed_memory:
+        from cliport.allocator import return_freed_memory
+
+        return_freed_memory()
     torch.manual_seed(0)
     device = torch.device(args.device)
     if device.type == "cpu":
@@ -118,7 +122,7 @@ def run_one(args) -> dict:
         "bench": "model", "mode": args.mode, "preset": args.preset, "batch": args.batch, "dtype": args.dtype,
         "channels_last": args.channels_last, "threads": torch.get_num_threads(), "device": device_name(device),
         "torch": torch.__version__, "cliport": cliport.__version__, "overrides": overrides,
-        "retain_freed_memory": args.retain_freed_memory,
+        "retain_freed_memory": args.retain_freed_memory, "return_freed_memory": args.return_freed_memory,
         "activation_checkpointing": args.activation_checkpointing, "adam_impl": args.adam_impl,
         "optimizer_in_backward": args.optimizer_in_backward, "joint_backward": args.joint_backward,
         "peak_memory_after_build_bytes": build_memory,
@@ -245,8 +249,10 @@ def main() -> None:
     parser.add_argument("--set", action="append", help="dotted spec override (repeatable)")
     parser.add_argument("--retain-freed-memory", action="store_true",
                         help="as the cliport command does: glibc keeps freed blocks (cliport.allocator)")
+    parser.add_argument("--return-freed-memory", action="store_true",
+                        help="as cliport train --low-memory does: glibc hands large freed blocks back at once")
     parser.add_argument("--activation-checkpointing", choices=list(memory.CHECKPOINT_LEVELS), default=None,
-                        help="train with the streams (or their blocks) checkpointed (cliport.memory)")
+                        help="train with the streams, their blocks, or both (nested) checkpointed (cliport.memory)")
     parser.add_argument("--adam-impl", choices=["default", *memory.ADAM_IMPLS], default="default",
                         help="Adam's implementation; default: torch's own choice (for-loop on CPU)")
     parser.add_argument("--optimizer-in-backward", action="store_true",
@@ -279,7 +285,7 @@ def main() -> None:
                        "--warmup", str(args.warmup), "--iters", str(args.iters)]
                 cmd += ["--channels-last"] * args.channels_last + ["--floor"] * args.floor
                 cmd += ["--profile", str(args.profile)] if args.profile else []
-                cmd += ["--retain-freed-memory"] * args.retain_freed_memory
+                cmd += ["--retain-freed-memory"] * args.retain_freed_memory + ["--return-freed-memory"] * args.return_freed_memory
                 cmd += ["--activation-checkpointing", args.activation_checkpointing] if args.activation_checkpointing else []
                 cmd += ["--adam-impl", args.adam_impl] + ["--optimizer-in-backward"] * args.optimizer_in_backward
                 cmd += ["--joint-backward"] * args.joint_backward + ["--zero-grad-after-step"] * args.zero_grad_after_step

@@ -44,7 +44,10 @@ __all__ = [
 #: ``streams``: each stream (spatial, semantic) of every FCN is one recomputed segment.
 #: ``blocks``: each residual block (ConvBlock, IdentityBlock) and U-Net up step (Up) inside the
 #: streams is one segment; frozen encoders, whose outputs need no gradient, are not recomputed.
-CHECKPOINT_LEVELS = ("streams", "blocks")
+#: ``nested``: both: a stream keeps only its input from the forward pass, and its recomputation
+#: keeps only its blocks' inputs, so the backward pass of a stream holds the activations of one
+#: block at a time (each block runs three times per step instead of two).
+CHECKPOINT_LEVELS = ("streams", "blocks", "nested")
 
 #: Adam implementations of :func:`make_adam`.
 ADAM_IMPLS = ("for-loop", "foreach", "fused")
@@ -57,14 +60,13 @@ DEFAULT_ADAM_IMPL = "fused"
 
 
 def _segment_types(level: str) -> tuple[type, ...]:
-    if level == "streams":
-        from cliport.streams.spatial import Stream
+    from cliport.streams.blocks import ConvBlock, IdentityBlock, Up
+    from cliport.streams.spatial import Stream
 
-        return (Stream,)
-    if level == "blocks":
-        from cliport.streams.blocks import ConvBlock, IdentityBlock, Up
-
-        return (ConvBlock, IdentityBlock, Up)
+    types = {"streams": (Stream,), "blocks": (ConvBlock, IdentityBlock, Up),
+             "nested": (Stream, ConvBlock, IdentityBlock, Up)}.get(level)
+    if types is not None:
+        return types
     raise ValueError(f"activation checkpointing: expected one of {', '.join(CHECKPOINT_LEVELS)}, got {level!r}")
 
 
@@ -116,7 +118,7 @@ def checkpointed_modules(policy: nn.Module) -> list[str]:
 
 def apply_activation_checkpointing(policy: nn.Module, level: str = "streams") -> list[str]:
     """Recompute the activations of ``policy``'s streams in the backward pass instead of keeping
-    them (``level``: ``streams`` or ``blocks``, see :data:`CHECKPOINT_LEVELS`).
+    them (``level``: ``streams``, ``blocks`` or ``nested``, see :data:`CHECKPOINT_LEVELS`).
 
     Wraps the modules in place with torch's ``checkpoint_wrapper`` (non-reentrant
     ``torch.utils.checkpoint``): segments whose inputs need no gradient (the image; a frozen

@@ -548,6 +548,12 @@ from cliport.train_args import build_parser  # noqa: E402
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.low_memory:
+        from cliport.allocator import return_freed_memory
+
+        return_freed_memory()
+        args.activation_checkpointing = args.activation_checkpointing or "nested"
+        args.optimizer_in_backward = True
     from cliport.data.episode import EpisodeError
     from cliport.registry import SpecError
 

@@ -37,16 +37,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default=None)
     p.add_argument("--channels-last", action="store_true",
                    help="convolution weights in channels-last memory format (faster on some CPUs and GPUs)")
-    p.add_argument("--activation-checkpointing", nargs="?", const="streams", choices=["streams", "blocks"],
-                   default=None, metavar="{streams,blocks}",
+    p.add_argument("--activation-checkpointing", nargs="?", const="streams", choices=["streams", "blocks", "nested"],
+                   default=None, metavar="{streams,blocks,nested}",
                    help="recompute the streams' activations in the backward pass instead of keeping them: "
                         "less memory, the same numbers, slower (alone: one segment per stream; 'blocks': one "
-                        "per residual/U-Net block)")
+                        "per residual/U-Net block; 'nested': both, the least memory)")
     p.add_argument("--adam-impl", choices=["for-loop", "foreach", "fused"], default=None,
                    help="Adam's implementation (same numbers; default: fused, the least memory)")
     p.add_argument("--optimizer-in-backward", action="store_true",
                    help="apply Adam to each parameter as soon as its gradient is ready and free it, so all "
                         "gradients never exist at once (not with --amp fp16 or several processes)")
+    p.add_argument("--low-memory", action="store_true",
+                   help="the least memory with the same numbers: --activation-checkpointing nested (unless "
+                        "given), --optimizer-in-backward, and freed memory handed back to the OS at once "
+                        "(cliport.allocator.return_freed_memory); slower")
     p.add_argument("--no-memory-check", action="store_true",
                    help="start even when the available memory looks too small for the run")
     p.add_argument("--log-every", type=int, default=1)

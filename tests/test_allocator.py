@@ -17,20 +17,25 @@ if sys.argv[1] == "retain":
     from cliport.allocator import retain_freed_memory
     assert retain_freed_memory() is True
     assert os.environ["MALLOC_MMAP_MAX_"] == "0"
+if sys.argv[1] == "retain-then-return":
+    from cliport.allocator import retain_freed_memory, return_freed_memory
+    assert retain_freed_memory() is True and return_freed_memory() is True
+    assert os.environ["MALLOC_MMAP_THRESHOLD_"] == "131072" and "MALLOC_MMAP_MAX_" not in os.environ
+size = int(sys.argv[2])
 before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 for _ in range(20):
-    a = np.ones(64 << 20, dtype=np.uint8)  # 64 MiB, above glibc's largest mmap threshold
+    a = np.ones(size, dtype=np.uint8)
     del a
 print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 """
 
 
-def _faults(mode: str) -> int:
+def _faults(mode: str, size: int = 64 << 20) -> int:
     # numpy asks for transparent huge pages on large arrays where the kernel allows it; whether it
     # gets them depends on the machine's memory state, and a 2 MiB page counts one fault for 512
     # small ones. Without the request both runs count small pages, which is what is compared.
     env = {**os.environ, "NUMPY_MADVISE_HUGEPAGE": "0"}
-    out = subprocess.run([sys.executable, "-c", PROBE, mode], capture_output=True, text=True, check=True, env=env)
+    out = subprocess.run([sys.executable, "-c", PROBE, mode, str(size)], capture_output=True, text=True, check=True, env=env)
     return int(out.stdout.strip().splitlines()[-1])
 
 
@@ -40,6 +45,16 @@ def test_retained_blocks_are_reused_instead_of_faulted_in_again():
     # By default each of the 20 blocks is a fresh mapping whose pages fault in again; retained,
     # the first block's pages are reused by the other 19.
     assert retained * 4 < default, (default, retained)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc only")
+def test_returned_blocks_go_back_to_the_os_even_below_the_dynamic_threshold():
+    # 8 MiB: glibc maps the first block, raises its threshold above 8 MiB when it is freed and
+    # serves the other 19 from the heap, keeping the memory; with the threshold fixed at 128 KiB
+    # (after retain_freed_memory, which it undoes) every block is mapped and unmapped again.
+    size = 8 << 20
+    default, returned = _faults("default", size), _faults("retain-then-return", size)
+    assert default * 4 < returned, (default, returned)
 
 
 def test_the_command_applies_it_unless_opted_out(monkeypatch):

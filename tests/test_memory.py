@@ -68,11 +68,16 @@ def test_checkpointing_gives_the_same_losses_gradients_and_batchnorm_statistics(
     plain, ckpt = _policy(), _policy()
     keys = list(plain.state_dict())
     names = memory.apply_activation_checkpointing(ckpt, level)
+    streams = ["pick.fcn.spatial", "pick.fcn.semantic", "place.key.spatial", "place.key.semantic",
+               "place.query.spatial", "place.query.semantic"]
+    blocks = [n for n in names if ".ups." in n or ".tail." in n]
     if level == "streams":
-        assert names == ["pick.fcn.spatial", "pick.fcn.semantic", "place.key.spatial", "place.key.semantic",
-                         "place.query.spatial", "place.query.semantic"]
-    else:
-        assert len(names) > 20 and all(".ups." in n or ".tail." in n for n in names)
+        assert names == streams
+    elif level == "blocks":
+        assert len(names) > 20 and blocks == names
+    else:  # every block inside its stream's wrapper
+        assert [n for n in names if n not in blocks] == streams and len(blocks) > 20
+        assert all(n.split(WRAPPED)[0] in streams for n in blocks)
     assert list(ckpt.state_dict()) == keys  # checkpoint files are unchanged
     # The segments really are recomputed in backward: a wrapped module starts twice per step (a
     # pre-hook: torch stops a recomputation early once it has the tensors backward needs, so the
@@ -83,7 +88,8 @@ def test_checkpointing_gives_the_same_losses_gradients_and_batchnorm_statistics(
     batch = _batch()
     want, want_grads = _losses_and_grads(plain, batch)
     got, got_grads = _losses_and_grads(ckpt, batch)
-    assert len(calls) == 2
+    # nested: the forward pass, the stream's recomputation, the block's own recomputation
+    assert len(calls) == (3 if level == "nested" else 2)
     assert got == pytest.approx(want, rel=1e-6)
     # Every trainable parameter has a gradient, the ones whose segment input (the image, the
     # frozen encoder's features) needs none included, and it is the plain model's.
@@ -114,7 +120,7 @@ def test_checkpointing_composes_with_bf16_autocast_and_channels_last():
 
 
 def test_unknown_level_and_a_policy_without_streams_are_refused():
-    with pytest.raises(ValueError, match="expected one of streams, blocks, got 'layers'"):
+    with pytest.raises(ValueError, match="expected one of streams, blocks, nested, got 'layers'"):
         memory.apply_activation_checkpointing(_policy(), "layers")
     with pytest.raises(ValueError, match="Sequential has no Stream module"):
         memory.apply_activation_checkpointing(nn.Sequential(nn.Linear(2, 2)), "streams")
@@ -262,7 +268,7 @@ def test_train_flags_train_like_the_default_run(tmp_path):
     # The run resumes with the normal step from the in-backward run's optimizer state.
     more = tr.train(SPEC, "fake", 1, 3, tmp_path / "fast", **kw)
     assert more.resumed_from == 2 and [r["step"] for r in more.losses] == [3]
-    with pytest.raises(ValueError, match="activation_checkpointing: expected one of streams, blocks"):
+    with pytest.raises(ValueError, match="activation_checkpointing: expected one of streams, blocks, nested"):
         tr.train(SPEC, "fake", 1, 2, tmp_path / "bad", activation_checkpointing="all", **kw)
     with pytest.raises(ValueError, match="adam_impl: expected one of for-loop, foreach, fused"):
         tr.train(SPEC, "fake", 1, 2, tmp_path / "bad", adam_impl="sgd", **kw)
@@ -284,5 +290,12 @@ def test_cli_flags_reach_train(monkeypatch, tmp_path):
     assert (seen["activation_checkpointing"], seen["adam_impl"], seen["optimizer_in_backward"]) == ("streams", "foreach", True)
     assert tr.main(base + ["--activation-checkpointing", "blocks"]) == 0
     assert (seen["activation_checkpointing"], seen["adam_impl"], seen["optimizer_in_backward"]) == ("blocks", None, False)
+    returned = []
+    monkeypatch.setattr("cliport.allocator.return_freed_memory", lambda: returned.append(1) or True)
+    assert tr.main(base + ["--low-memory"]) == 0
+    assert (seen["activation_checkpointing"], seen["adam_impl"], seen["optimizer_in_backward"]) == ("nested", None, True)
+    assert returned == [1]
+    assert tr.main(base + ["--low-memory", "--activation-checkpointing", "streams"]) == 0
+    assert (seen["activation_checkpointing"], seen["optimizer_in_backward"]) == ("streams", True)
     with pytest.raises(SystemExit):
         build_parser().parse_args(base + ["--adam-impl", "sgd"])
