@@ -124,14 +124,24 @@ def test_preset_forward_backward_full_size(name, vocab_file):
     policy.train()
     batch = make_batch(policy, 1)
     goal = batch.get("goal")
-    pick_logits = policy.pick(batch["image"], goal)
-    place_logits = policy.place(batch["image"], goal, pivot=batch["pick"])
+    with torch.no_grad():  # the shapes only: graphs kept here would double the test's peak memory
+        pick_logits = policy.pick(batch["image"], goal)
+        place_logits = policy.place(batch["image"], goal, pivot=batch["pick"])
     assert pick_logits.shape == (1, 1, H, W)
     assert place_logits.shape == (1, 36, H, W)
-    losses = policy.loss(batch)
+    del pick_logits, place_logits
+    # One head's graph at a time (the gradients of the total are their sum): the peak memory of
+    # the test stays that of the larger head.
+    pick_loss = policy.pick.loss(batch["image"], goal, batch["pick"], batch["pick_theta"])
+    pick_loss.backward()
+    place_loss = policy.place.loss(batch["image"], goal, batch["place"], batch["place_theta"], pivot=batch["pick"])
+    place_loss.backward()
+    with torch.no_grad():
+        losses = policy.loss(batch)
     assert set(losses) == {"pick", "place", "total"}
     assert all(torch.isfinite(v) for v in losses.values())
-    losses["total"].backward()
+    assert float(losses["pick"]) == pytest.approx(float(pick_loss), rel=1e-5)
+    assert float(losses["place"]) == pytest.approx(float(place_loss), rel=1e-5)
     trainable = policy.trainable_parameters()
     assert trainable, "a policy must have trainable parameters"
     # Every trainable tensor is connected to the loss. (Some gradients are exactly zero at random
