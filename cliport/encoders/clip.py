@@ -18,9 +18,9 @@ from typing import Literal
 import torch
 from torch import nn
 
-from cliport.features import TextFeatures
 from cliport.registry import TEXT_ENCODERS, VISION_ENCODERS, SpecError, join_path
 
+from .clip_tokens import ClipStyleText
 from .shared import (
     PRECISION_DTYPES,
     FrozenHolder,
@@ -292,7 +292,7 @@ def _tokenizer():
 
 
 @TEXT_ENCODERS.register("clip_text")
-class ClipText(FrozenHolder):
+class ClipText(ClipStyleText, FrozenHolder):
     """CLIP's text transformer (BPE tokenizer bundled with open_clip; context 77).
 
     ``encode(texts)`` returns ``sentence [B, 1024]`` (EOT feature x text_projection),
@@ -363,28 +363,17 @@ class ClipText(FrozenHolder):
             rows.append((ids,))
         return rows
 
-    def _encode_uncached(self, texts: list[str]) -> list[tuple]:
-        """Per-string (sentence, tokens, mask) from the frozen model, on its device."""
-        ids = self.tokenize(texts).to(self.device)
-        with torch.no_grad():
-            sentence, tokens = _encode_clip_tokens(self.shared, ids)
-        mask = ids != 0
-        return [(sentence[i].clone(), tokens[i].clone(), mask[i].clone()) for i in range(len(texts))]
+    pad_id = 0  # CLIP pads with zeros after EOT
 
-    def encode(self, texts: list[str]) -> TextFeatures:
-        texts = check_texts(texts, type(self).__name__)
-        if not texts:
-            device = self.device
-            return TextFeatures(torch.zeros(0, self.dim, device=device),
-                                torch.zeros(0, self.context_length, self.token_dim, device=device),
-                                torch.zeros(0, self.context_length, dtype=torch.bool, device=device))
-        if self.frozen:
-            rows = cached_rows(self.shared_entry.cache("clip_text"), texts, self._encode_uncached)
-            return TextFeatures(torch.stack([r[0] for r in rows]), torch.stack([r[1] for r in rows]),
-                                torch.stack([r[2] for r in rows]))
-        ids = self.tokenize(texts).to(self.device)
-        sentence, tokens = _encode_clip_tokens(self.text, ids)
-        return TextFeatures(sentence, tokens, ids != 0)
+    @staticmethod
+    def _text_features(net: nn.Module, ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return _encode_clip_tokens(net, ids)
+
+    def _trainable_net(self) -> nn.Module:
+        return self.text
+
+    def _features_key(self) -> str:
+        return "clip_text"
 
     def extra_repr(self) -> str:
         return f"weights={self.weights!r}, frozen={self.frozen}, precision={self.precision!r}"

@@ -22,11 +22,11 @@ from typing import Literal
 import torch
 from torch import nn
 
-from cliport.features import TextFeatures
 from cliport.registry import TEXT_ENCODERS, VISION_ENCODERS, SpecError, join_path
 
 from .backbone import PyramidEncoder, check_model_name, meta_build, quiet_logger, report_once
 from .clip import CLIP_MODEL_NAME, _hf_cache_dir, clip_convert, load_clip
+from .clip_tokens import ClipStyleText
 from .shared import (
     FrozenHolder,
     LRUCache,
@@ -328,7 +328,7 @@ def open_clip_tokenizer(model: str):
 
 
 @TEXT_ENCODERS.register("open_clip_text")
-class OpenClipText(FrozenHolder):
+class OpenClipText(ClipStyleText, FrozenHolder):
     """The text tower of any open_clip model: ``sentence [B, D]`` (the model's own pooling and
     projection, what ``encode_text`` returns), ``tokens [B, T, W]`` (final layer, after its norm)
     and ``mask [B, T]`` (token id != the tokenizer's padding id). The tokenizer is open_clip's for
@@ -419,27 +419,15 @@ class OpenClipText(FrozenHolder):
             return torch.zeros(0, self.context_length, dtype=torch.long)
         return torch.stack([r[0] for r in rows])
 
-    def _encode_uncached(self, texts: list[str]) -> list[tuple]:
-        ids = self.tokenize(texts).to(self.device)
-        with torch.no_grad():
-            sentence, tokens = _text_features(self.shared, ids)
-        mask = ids != self.pad_id
-        return [(sentence[i].clone(), tokens[i].clone(), mask[i].clone()) for i in range(len(texts))]
+    @staticmethod
+    def _text_features(net: nn.Module, ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return _text_features(net, ids)
 
-    def encode(self, texts: list[str]) -> TextFeatures:
-        texts = check_texts(texts, type(self).__name__)
-        if not texts:
-            device = self.device
-            return TextFeatures(torch.zeros(0, self.dim, device=device),
-                                torch.zeros(0, self.context_length, self.token_dim, device=device),
-                                torch.zeros(0, self.context_length, dtype=torch.bool, device=device))
-        if self.frozen:
-            rows = cached_rows(self.shared_entry.cache(f"open_clip_text:{self.model_name}"), texts, self._encode_uncached)
-            return TextFeatures(torch.stack([r[0] for r in rows]), torch.stack([r[1] for r in rows]),
-                                torch.stack([r[2] for r in rows]))
-        ids = self.tokenize(texts).to(self.device)
-        sentence, tokens = _text_features(self.text.model, ids)
-        return TextFeatures(sentence, tokens, ids != self.pad_id)
+    def _trainable_net(self) -> nn.Module:
+        return self.text.model
+
+    def _features_key(self) -> str:
+        return f"open_clip_text:{self.model_name}"
 
     def extra_repr(self) -> str:
         return f"model={self.model_name!r}, weights={self.weights!r}, frozen={self.frozen}, precision={self.precision!r}"
