@@ -63,8 +63,8 @@ def _segment_types(level: str) -> tuple[type, ...]:
     from cliport.streams.blocks import ConvBlock, IdentityBlock, Up
     from cliport.streams.spatial import Stream
 
-    types = {"streams": (Stream,), "blocks": (ConvBlock, IdentityBlock, Up),
-             "nested": (Stream, ConvBlock, IdentityBlock, Up)}.get(level)
+    streams, blocks = (Stream,), (ConvBlock, IdentityBlock, Up)
+    types = {"streams": streams, "blocks": blocks, "nested": streams + blocks}.get(level)
     if types is not None:
         return types
     raise ValueError(f"activation checkpointing: expected one of {', '.join(CHECKPOINT_LEVELS)}, got {level!r}")

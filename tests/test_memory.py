@@ -278,6 +278,10 @@ def test_cli_flags_reach_train(monkeypatch, tmp_path):
     args = build_parser().parse_args(["--preset", "cliport", "--task", "t", "--demos", "1", "--steps", "1",
                                       "--out", "o"])
     assert (args.activation_checkpointing, args.adam_impl, args.optimizer_in_backward) == (None, None, False)
+    # the parser (kept free of torch) lists the levels and Adam implementations of cliport.memory
+    choices = {a.dest: a.choices for a in build_parser()._actions}
+    assert tuple(choices["activation_checkpointing"]) == memory.CHECKPOINT_LEVELS
+    assert tuple(choices["adam_impl"]) == memory.ADAM_IMPLS
     seen = {}
 
     def fake_train(*a, **kw):

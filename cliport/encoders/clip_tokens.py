@@ -8,7 +8,6 @@ This module imports torch only; the encoders load their models themselves.
 from __future__ import annotations
 
 import torch
-from torch import nn
 
 from cliport.features import TextFeatures
 
@@ -48,6 +47,3 @@ class ClipStyleText:
         ids = self.tokenize(texts).to(self.device)
         sentence, tokens = self._text_features(self._trainable_net(), ids)
         return TextFeatures(sentence, tokens, ids != self.pad_id)
-
-    def _trainable_net(self) -> nn.Module:  # pragma: no cover - every encoder defines it
-        raise NotImplementedError
