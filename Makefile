@@ -6,7 +6,7 @@ STAMP := $(VENV)/.cliport-installed
 # Two pytest-xdist workers (one torch thread each) on the 2-core machines this runs on.
 PYTEST_ARGS ?= -n 2 --durations=25
 
-.PHONY: install test test-fast quickstart clean
+.PHONY: install test test-ray test-fast quickstart clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -17,14 +17,21 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
-# The linter, then the full suite, slow tests included (this is what CI runs).
+# The linter, then the full suite, slow tests included (this is what CI runs). The Ray tests start
+# Ray's daemons and kill real workers: they run after the rest, one at a time, in a session and PID
+# namespace of their own (tests/isolated.sh), so nothing outside them can be signalled.
 test: $(STAMP)
 	$(PY) -m ruff check .
-	$(PY) -m pytest -q $(PYTEST_ARGS)
+	$(PY) -m pytest -q -m "not ray" $(PYTEST_ARGS)
+	$(MAKE) test-ray
+
+test-ray: $(STAMP)
+	tests/isolated.sh $(PY) -m pytest -q -p no:xdist -m ray --durations=10
 
 # Everything but the tests marked slow.
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -m "not slow" $(PYTEST_ARGS)
+	$(PY) -m pytest -q -m "not slow and not ray" $(PYTEST_ARGS)
+	tests/isolated.sh $(PY) -m pytest -q -p no:xdist -m "ray and not slow"
 
 # Demos -> train cliport and transporter briefly -> evaluate -> print the table (CPU, random-init encoders).
 quickstart: $(STAMP)

@@ -8,6 +8,14 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
 
+def pytest_collection_modifyitems(items):
+    # A test that starts a local Ray is a Ray test wherever it lives (`make test` runs them apart,
+    # in their own PID namespace: tests/isolated.sh).
+    for item in items:
+        if "local_ray" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.ray)
+
+
 @pytest.fixture(autouse=True, scope="session")
 def _torch_threads():
     try:

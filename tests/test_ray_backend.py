@@ -1,10 +1,20 @@
-"""The Ray backend on a local 2-CPU Ray: same outputs as the local pool (the retry rule after a
-lost worker is tested without Ray, in test_backend_retries.py)."""
+"""The Ray backend on a local 2-CPU Ray: the same outputs as the local pool (episodes, result
+files, an ablation table), real lost workers (killed from outside, crashing inside) retried on
+fresh actors, and generation resumed after its driver was killed. The retry rule's corner cases
+are tested without Ray, in test_backend_retries.py.
+
+These tests kill real processes; ``make test`` runs them in their own PID namespace where the
+machine allows it (``tests/isolated.sh``), so nothing outside them can be signalled."""
 from __future__ import annotations
 
 import hashlib
+import json
 import os
+import shutil
+import signal
+import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -14,7 +24,9 @@ ray = pytest.importorskip("ray")
 from cliport import backends  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
-from helpers import fake_env_factory  # noqa: E402,F401  (importable by the Ray workers too)
+from helpers import TASK, TINY_TRANSPORTER, e2e_run, fake_env_factory  # noqa: E402,F401  (importable by the Ray workers too)
+
+pytestmark = pytest.mark.ray
 
 
 _STATE = {}
@@ -75,3 +87,184 @@ def test_the_cli_flags(tmp_path, capsys):
 def test_unknown_backend_and_missing_cluster():
     with pytest.raises(ValueError, match="backend must be one of"):
         backends.executor("slurm", 2)
+
+
+# ----------------------------------------------------------------------------- lost workers
+
+
+def _square(x):
+    return x * x
+
+
+def _stall_first_attempt(marks: str, name: str):
+    """The first attempt records its pid and stalls (bounded, far past the test's kill); the
+    retried attempt, on a fresh worker, returns at once."""
+    pid_file = Path(marks) / f"{name}.pid"
+    if not pid_file.exists():
+        tmp = pid_file.with_suffix(".tmp")
+        tmp.write_text(str(os.getpid()))
+        os.replace(tmp, pid_file)
+        for _ in range(12000):
+            time.sleep(0.01)
+        return ("never killed", os.getpid())
+    return ("retried", os.getpid())
+
+
+def _meet(marks: str, me: str, other: str):
+    """Marks its arrival and waits (bounded) for the other task's: both arrive only when two
+    workers run them at the same time."""
+    (Path(marks) / f"{me}.here").touch()
+    for _ in range(1200):
+        if (Path(marks) / f"{other}.here").exists():
+            return ("met", os.getpid())
+        time.sleep(0.01)
+    return ("alone", os.getpid())
+
+
+def _wait_for(path: Path, what: str, steps: int = 2400) -> None:
+    for _ in range(steps):  # bounded poll
+        if path.exists():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"{what}: {path} never appeared")
+
+
+def test_a_worker_killed_mid_task_is_replaced_and_its_task_retried(local_ray, tmp_path):
+    with backends.executor("ray", 2, max_retries=1) as ex:
+        stalled = ex.submit(_stall_first_attempt, str(tmp_path), "a")
+        _wait_for(tmp_path / "a.pid", "the stalling task never started")
+        pid = int((tmp_path / "a.pid").read_text())
+        others = [ex.submit(_square, i) for i in range(5)]
+        os.kill(pid, signal.SIGKILL)  # what the OOM killer or a lost node does to a worker
+        status, new_pid = stalled.result(timeout=300)
+        assert status == "retried" and new_pid != pid
+        assert [f.result(timeout=300) for f in others] == [i * i for i in range(5)]
+        assert ex.retried == [f"_stall_first_attempt({str(tmp_path)!r}, 'a')"]
+        # Two workers again, not one: two tasks that wait for each other both get through.
+        met = [ex.submit(_meet, str(tmp_path), me, other) for me, other in (("x", "y"), ("y", "x"))]
+        assert [f.result(timeout=300)[0] for f in met] == ["met", "met"]
+        assert len({f.result()[1] for f in met} | {pid}) == 3
+
+
+def _crash(x):
+    if x == "crash":
+        os._exit(7)  # the process dies inside the work, as a segfault would take it
+    return x
+
+
+def test_a_task_whose_worker_keeps_dying_fails_with_worker_lost_and_the_rest_finish(local_ray):
+    with backends.executor("ray", 2, max_retries=1) as ex:
+        bad = ex.submit(_crash, "crash")
+        good = [ex.submit(_crash, i) for i in range(4)]
+        with pytest.raises(backends.WorkerLost, match=r"_crash\('crash'\): its Ray worker died 2 times "
+                                                      r"\(retry budget 1\)"):
+            bad.result(timeout=300)
+        assert [g.result(timeout=300) for g in good] == [0, 1, 2, 3]
+        assert ex.retried == ["_crash('crash')"]
+
+
+# ----------------------------------------------------------------------------- resuming after the driver
+
+
+@pytest.mark.slow
+def test_generation_on_ray_resumes_after_its_driver_is_killed(local_ray, tmp_path):
+    from cliport.data.demos import generate
+    from cliport.data.manifest import verify_dataset
+
+    clean = generate("fake-task", "train", 10, tmp_path / "clean", workers=2, env_factory=fake_env_factory,
+                     progress=False)
+    # The driver starts its own private Ray; it and its Ray are killed together, half-way.
+    script = (
+        "import sys; sys.path.insert(0, sys.argv[1]);"
+        "from helpers import fake_env_factory;"
+        "from cliport.data.demos import generate;"
+        "generate('fake-task', 'train', 10, sys.argv[2], workers=2, env_factory=fake_env_factory,"
+        " progress=False, backend='ray')"
+    )
+    run = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-c", script, str(Path(__file__).parent), str(run)],
+                            start_new_session=True, env={**os.environ, "FAKE_ENV_STEP_DELAY": "0.3"},
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    ep_dir = run / "fake-task-train" / "episodes"
+    try:
+        for _ in range(2400):  # bounded poll until a few episodes exist
+            if ep_dir.is_dir() and len(list(ep_dir.glob("seed-*.npz"))) >= 3:
+                break
+            if proc.poll() is not None:
+                break
+            time.sleep(0.05)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        _, err = proc.communicate()
+    assert proc.returncode == -signal.SIGKILL, f"the driver ended before it was killed: {err.decode()[-2000:]}"
+    done_before = {int(p.name[5:11]) for p in ep_dir.glob("seed-*.npz")}
+    assert 3 <= len(done_before) < 10
+    resumed = generate("fake-task", "train", 10, run, workers=2, env_factory=fake_env_factory, progress=False,
+                       backend="ray")
+    assert resumed.seeds == clean.seeds
+    assert not set(resumed.attempted) & done_before  # finished episodes are kept, not redone
+    assert _digests(run) == _digests(tmp_path / "clean")
+    assert verify_dataset(run / "fake-task-train").ok
+
+
+# ----------------------------------------------------------------------------- evaluation and ablation
+
+
+def _results(root: Path) -> dict[str, bytes]:
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted((root / "eval").rglob("*.json"))}
+
+
+@pytest.mark.slow
+def test_evaluation_on_ray_writes_the_local_pools_result_files(local_ray, tmp_path_factory, tmp_path):
+    from cliport import evaluate as ev
+
+    run = e2e_run(tmp_path_factory.getbasetemp())
+    out = {}
+    for backend in ("local", "ray"):
+        copy = tmp_path / backend
+        shutil.copytree(run, copy, ignore=shutil.ignore_patterns("eval"))
+        val = ev.evaluate(copy, TASK, "val", 2, "all", workers=2, backend=backend, progress=False)
+        test = ev.evaluate(copy, TASK, "test", 2, "best", workers=2, backend=backend, progress=False)
+        out[backend] = (val, test, _results(copy))
+    (val_a, test_a, files_a), (val_b, test_b, files_b) = out["local"], out["ray"]
+    assert len(files_a) >= 4 and files_a.keys() == files_b.keys()
+    for name in files_a:
+        assert files_a[name] == files_b[name], name
+    assert (val_a, test_a) == (val_b, test_b)
+
+
+@pytest.mark.slow
+def test_an_ablation_table_runs_its_demos_and_evaluation_on_ray(local_ray, tmp_path):
+    import yaml
+
+    from cliport import ablate
+    from cliport import data
+    from cliport import evaluate as ev
+
+    table_file = tmp_path / "tiny.yaml"
+    table_file.write_text(yaml.safe_dump({
+        "name": "tiny", "title": "tiny table",
+        "rows": [{"label": "Transporter", "preset": "transporter"}],
+        "tasks": [TASK], "demos": [1], "seeds": [0],
+        "train": {"steps": 2, "batch_size": 1, "save_steps": [1, 2]},
+        "eval": {"val_episodes": 2, "test_episodes": 2, "workers": 2},
+        "data": {"train": 1, "val": 2, "test": 2, "workers": 2},
+        "overrides": TINY_TRANSPORTER,
+    }))
+    out = tmp_path / "out"
+    assert ablate.main([str(table_file), "--out", str(out), "--backend", "ray", "--no-progress"]) == 0
+    cells = json.loads((out / "cells.json").read_text())["cells"]
+    assert [c["status"] for c in cells] == ["done"]
+    # The demos are the local pool's, byte for byte.
+    for split, n in (("train", 1), ("val", 2), ("test", 2)):
+        data.generate(TASK, split, n, tmp_path / "local-data", workers=2, progress=False)
+        assert _digests(out / "data" / f"{TASK}-{split}") == _digests(tmp_path / "local-data" / f"{TASK}-{split}")
+    # The result files are what the local pool writes for the same checkpoints.
+    run = out / cells[0]["run"]
+    copy = tmp_path / "local-run"
+    shutil.copytree(run, copy, ignore=shutil.ignore_patterns("eval"))
+    ev.evaluate(copy, TASK, "val", 2, "all", data_dir=out / "data", workers=2, progress=False)
+    ev.evaluate(copy, TASK, "test", 2, "best", data_dir=out / "data", workers=2, progress=False)
+    assert _results(copy) == _results(run)
+    assert f"| Transporter | {cells[0]['test']:.1f} |" in (out / "table.md").read_text()
