@@ -21,6 +21,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import multiprocessing
 import os
+import socket
 import sys
 import threading
 from collections import deque
@@ -79,6 +80,20 @@ def _import_ray():
     return ray
 
 
+def unreachable(address: str, timeout_s: float = 5.0) -> str | None:
+    """Why a TCP connection to a Ray address's ``host:port`` cannot be opened, or None when it
+    can (or the address has no port to try: ``auto`` is Ray's to resolve). Ray itself keeps
+    retrying an address where nothing listens for minutes before it gives up."""
+    host, sep, port = address.split("://", 1)[-1].rstrip("/").rpartition(":")
+    if not sep or not port.isdigit() or not host:
+        return None
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+            return None
+    except OSError as err:
+        return f"{type(err).__name__}: {err}"
+
+
 class _Worker:
     """Body of the Ray actor (decorated with ``ray.remote`` when a RayExecutor starts)."""
 
@@ -125,6 +140,10 @@ class RayExecutor(cf.Executor):
                 kwargs.update(num_cpus=max_workers, runtime_env={"env_vars": {
                     "PYTHONPATH": os.pathsep.join(paths), "OMP_NUM_THREADS": "1"}})
             else:
+                reason = unreachable(address)
+                if reason is not None:
+                    raise BackendUnavailable(f"cannot reach the Ray cluster at {address!r} ({reason}): is a Ray "
+                                             f"head running there (`ray start --head`)?")
                 kwargs["address"] = address
             try:
                 ray.init(**kwargs)

@@ -174,3 +174,49 @@ def test_bad_sizes_are_refused(fake_ray):
         backends.RayExecutor(0)
     with pytest.raises(ValueError, match="max_retries must be >= 0"):
         backends.RayExecutor(1, max_retries=-1)
+
+
+class _Uninitialised(FakeRay):
+    def __init__(self):
+        super().__init__()
+        self.init_calls = []
+
+    def is_initialized(self):
+        return False
+
+    def init(self, **kwargs):
+        self.init_calls.append(kwargs)
+
+
+def _closed_port() -> int:
+    import socket
+
+    with socket.socket() as s:  # a port that was just free: nothing listens there
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_an_address_where_nothing_listens_fails_at_once_and_names_itself(monkeypatch):
+    fake = _Uninitialised()
+    monkeypatch.setattr(backends, "_import_ray", lambda: fake)
+    for address in (f"127.0.0.1:{_closed_port()}", f"ray://127.0.0.1:{_closed_port()}"):
+        with pytest.raises(backends.BackendUnavailable, match=r"cannot reach the Ray cluster at "
+                                                              rf"'{address}' \(ConnectionRefusedError"):
+            backends.RayExecutor(2, address=address)
+    assert fake.init_calls == []  # Ray was not asked to retry it for minutes
+
+
+def test_a_reachable_address_is_handed_to_ray(monkeypatch):
+    import socket
+
+    fake = _Uninitialised()
+    monkeypatch.setattr(backends, "_import_ray", lambda: fake)
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen()
+        address = f"127.0.0.1:{server.getsockname()[1]}"
+        assert backends.unreachable(address) is None
+        assert backends.unreachable("auto") is None  # Ray's to resolve
+        ex = backends.RayExecutor(1, address=address, poll_s=0.01)
+        ex.shutdown(wait=False)
+    assert fake.init_calls and fake.init_calls[0]["address"] == address
