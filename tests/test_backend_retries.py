@@ -220,3 +220,15 @@ def test_a_reachable_address_is_handed_to_ray(monkeypatch):
         ex = backends.RayExecutor(1, address=address, poll_s=0.01)
         ex.shutdown(wait=False)
     assert fake.init_calls and fake.init_calls[0]["address"] == address
+
+
+def test_the_demos_command_reports_an_unreachable_cluster(monkeypatch, tmp_path, capsys):
+    from cliport.data.cli import demos_main
+
+    monkeypatch.setattr(backends, "_import_ray", _Uninitialised)
+    address = f"127.0.0.1:{_closed_port()}"
+    assert demos_main(["--task", "fake-task", "--split", "val", "--episodes", "1", "--data", str(tmp_path),
+                       "--workers", "2", "--env-factory", "helpers:fake_env_factory", "--backend", "ray",
+                       "--address", address, "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("cliport demos: error: cannot reach the Ray cluster at") and address in err

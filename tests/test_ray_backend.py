@@ -84,7 +84,7 @@ def test_the_cli_flags(tmp_path, capsys):
     assert '"episodes": 3' in capsys.readouterr().out
 
 
-def test_unknown_backend_and_missing_cluster():
+def test_an_unknown_backend_is_refused():
     with pytest.raises(ValueError, match="backend must be one of"):
         backends.executor("slurm", 2)
 

@@ -47,6 +47,7 @@ def demos_main(argv: list[str]) -> int:
     args = parser.parse_args(argv)
 
     from cliport.data.demos import GenerationError, generate
+    from cliport.errors import CliportError
 
     try:
         rep = generate(
@@ -63,7 +64,7 @@ def demos_main(argv: list[str]) -> int:
             progress=not args.no_progress,
             backend=args.backend, address=args.address, max_retries=args.max_retries,
         )
-    except (GenerationError, ValueError) as e:
+    except (GenerationError, CliportError, ValueError) as e:  # CliportError: the backend (no Ray, no cluster)
         print(f"cliport demos: error: {e}", file=sys.stderr)
         return 1
     print(json.dumps({"path": str(rep.path), "episodes": rep.n_episodes, "new": rep.n_new,
