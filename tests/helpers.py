@@ -25,6 +25,9 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -175,6 +178,36 @@ class FakeEnv:
 
 def fake_env_factory(task: str, split: str, **options) -> FakeEnv:
     return FakeEnv(task, split, **options)
+
+
+def generate_and_kill(run: Path, n: int, at: int, backend: str = "local", step_delay: float = 0.3) -> tuple[int, str]:
+    """Start generating ``n`` fake-task train episodes into ``run`` with two workers in a driver
+    process of its own session, wait (bounded) until ``at`` episodes are written, then SIGKILL the
+    session (the driver, its workers, its private Ray). Returns the driver's exit code and the
+    end of its stderr."""
+    script = (
+        "import sys; sys.path.insert(0, sys.argv[1]);"
+        "from helpers import fake_env_factory;"
+        "from cliport.data.demos import generate;"
+        f"generate('fake-task', 'train', {n}, sys.argv[2], workers=2, env_factory=fake_env_factory,"
+        f" progress=False, backend={backend!r})"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", script, str(Path(__file__).parent), str(run)],
+                            start_new_session=True, env={**os.environ, "FAKE_ENV_STEP_DELAY": str(step_delay)},
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    ep_dir = Path(run) / "fake-task-train" / "episodes"
+    try:
+        for _ in range(2400):  # bounded poll until enough episodes exist
+            if ep_dir.is_dir() and len(list(ep_dir.glob("seed-*.npz"))) >= at:
+                break
+            if proc.poll() is not None:
+                break
+            time.sleep(0.05)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        _, err = proc.communicate()
+    return proc.returncode, err.decode(errors="replace")[-2000:]
 
 
 def expected_successes(split_seeds):

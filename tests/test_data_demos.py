@@ -15,7 +15,7 @@ from cliport.data.episode import read_episode
 from cliport.data.manifest import load_manifest, verify_dataset
 
 sys.path.insert(0, str(Path(__file__).parent))
-from helpers import expected_successes, fake_env_factory  # noqa: E402
+from helpers import expected_successes, fake_env_factory, generate_and_kill  # noqa: E402
 
 TASK = "fake-task"
 
@@ -202,29 +202,10 @@ def test_worker_count_does_not_change_the_saved_set(tmp_path):
 @pytest.mark.slow
 def test_resume_after_sigkill_of_parallel_run(tmp_path):
     clean = _gen(tmp_path / "clean", "train", 10)
-    script = (
-        "import sys; sys.path.insert(0, sys.argv[1]);"
-        "from helpers import fake_env_factory;"
-        "from cliport.data.demos import generate;"
-        "generate('fake-task', 'train', 10, sys.argv[2], workers=2, env_factory=fake_env_factory,"
-        " progress=False)"
-    )
     run = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-c", script, str(Path(__file__).parent), str(run)],
-                            start_new_session=True, env={**os.environ, "FAKE_ENV_STEP_DELAY": "0.3"})
+    rc, err = generate_and_kill(run, 10, at=3)
+    assert rc != 0, f"the run finished before it could be killed: {err}"
     ep_dir = run / "fake-task-train" / "episodes"
-    try:
-        for _ in range(1200):  # poll (bounded) until a few episodes exist
-            if ep_dir.is_dir() and len(list(ep_dir.glob("seed-*.npz"))) >= 3:
-                break
-            if proc.poll() is not None:
-                break
-            time.sleep(0.05)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
-    assert proc.returncode != 0, "the run finished before it could be killed"
     folder = run / "fake-task-train"
     done_before = set(int(p.name[5:11]) for p in ep_dir.glob("seed-*.npz"))
     rep = _gen(run, "train", 10, workers=2)

@@ -12,7 +12,6 @@ import json
 import os
 import shutil
 import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -24,7 +23,7 @@ ray = pytest.importorskip("ray")
 from cliport import backends  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
-from helpers import TASK, TINY_TRANSPORTER, e2e_run, fake_env_factory  # noqa: E402,F401  (importable by the Ray workers too)
+from helpers import TASK, TINY_TRANSPORTER, e2e_run, fake_env_factory, generate_and_kill  # noqa: E402,F401  (importable by the Ray workers too)
 
 pytestmark = pytest.mark.ray
 
@@ -174,30 +173,10 @@ def test_generation_on_ray_resumes_after_its_driver_is_killed(local_ray, tmp_pat
     clean = generate("fake-task", "train", 10, tmp_path / "clean", workers=2, env_factory=fake_env_factory,
                      progress=False)
     # The driver starts its own private Ray; it and its Ray are killed together, half-way.
-    script = (
-        "import sys; sys.path.insert(0, sys.argv[1]);"
-        "from helpers import fake_env_factory;"
-        "from cliport.data.demos import generate;"
-        "generate('fake-task', 'train', 10, sys.argv[2], workers=2, env_factory=fake_env_factory,"
-        " progress=False, backend='ray')"
-    )
     run = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-c", script, str(Path(__file__).parent), str(run)],
-                            start_new_session=True, env={**os.environ, "FAKE_ENV_STEP_DELAY": "0.3"},
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    rc, err = generate_and_kill(run, 10, at=3, backend="ray")
+    assert rc == -signal.SIGKILL, f"the driver ended before it was killed: {err}"
     ep_dir = run / "fake-task-train" / "episodes"
-    try:
-        for _ in range(2400):  # bounded poll until a few episodes exist
-            if ep_dir.is_dir() and len(list(ep_dir.glob("seed-*.npz"))) >= 3:
-                break
-            if proc.poll() is not None:
-                break
-            time.sleep(0.05)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-        _, err = proc.communicate()
-    assert proc.returncode == -signal.SIGKILL, f"the driver ended before it was killed: {err.decode()[-2000:]}"
     done_before = {int(p.name[5:11]) for p in ep_dir.glob("seed-*.npz")}
     assert 3 <= len(done_before) < 10
     resumed = generate("fake-task", "train", 10, run, workers=2, env_factory=fake_env_factory, progress=False,
