@@ -6,6 +6,8 @@ import pytest
 # Tests never download anything: make every hub client fail fast instead of trying the network.
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+# ... and no Ray usage report is sent from the tests' local Rays.
+os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 
 
 def pytest_collection_modifyitems(items):
