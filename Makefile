@@ -25,13 +25,15 @@ test: $(STAMP)
 	$(PY) -m pytest -q -m "not ray" $(PYTEST_ARGS)
 	$(MAKE) test-ray
 
+RAY_PYTEST := tests/isolated.sh $(PY) -m pytest -q -p no:xdist
+
 test-ray: $(STAMP)
-	tests/isolated.sh $(PY) -m pytest -q -p no:xdist -m ray --durations=10
+	$(RAY_PYTEST) -m ray --durations=10
 
 # Everything but the tests marked slow.
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -m "not slow and not ray" $(PYTEST_ARGS)
-	tests/isolated.sh $(PY) -m pytest -q -p no:xdist -m "ray and not slow"
+	$(RAY_PYTEST) -m "ray and not slow"
 
 # Demos -> train cliport and transporter briefly -> evaluate -> print the table (CPU, random-init encoders).
 quickstart: $(STAMP)

@@ -9,6 +9,7 @@ raises the same kinds of errors, and runs without Ray installed.
 from __future__ import annotations
 
 import itertools
+import socket
 import types
 
 import pytest
@@ -189,8 +190,6 @@ class _Uninitialised(FakeRay):
 
 
 def _closed_port() -> int:
-    import socket
-
     with socket.socket() as s:  # a port that was just free: nothing listens there
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
@@ -207,8 +206,6 @@ def test_an_address_where_nothing_listens_fails_at_once_and_names_itself(monkeyp
 
 
 def test_a_reachable_address_is_handed_to_ray(monkeypatch):
-    import socket
-
     fake = _Uninitialised()
     monkeypatch.setattr(backends, "_import_ray", lambda: fake)
     with socket.socket() as server:
