@@ -41,3 +41,18 @@ scales:
     eval: {val_episodes: 2, test_episodes: 2}
     data: {train: 2, val: 2, test: 2, workers: 1}
     overrides: ["place.n_rotations=12"]
+  # A table that learns on a 2-core CPU: the Transporter row with the CPU training recipe
+  # (cliport.quickstart.CPU_RECIPE: the two speed switches and the summed loss, not the paper's
+  # numerics) on the tasks whose learning curves rise within a few hundred steps (bench/README.md,
+  # Learning), 20 val episodes per checkpoint to select, 50 test episodes for the selected one.
+  cpu:
+    rows:
+      - {label: Transporter, preset: transporter}
+    tasks: [block-insertion, place-red-in-green, align-box-corner]
+    demos: [10]
+    seeds: [0]
+    train: {steps: 200, batch_size: 1, save_steps: [50, 100, 200]}
+    eval: {val_episodes: 20, test_episodes: 50, workers: 2}
+    data: {train: 10, val: 20, test: 50, workers: 2}
+    overrides: ["place.query_rotation=features", "pick.pad_to_square=false",
+                "pick.loss_reduction=sum", "place.loss_reduction=sum"]

@@ -255,6 +255,7 @@ def run_cell(table: Table, row: Row, task: str, demos: int, seed: int, out: Path
     if available is not None and task not in available:
         raise RuntimeError(f"task not available: {task!r} is not a task of this simulator "
                            f"(see `cliport tasks`)")
+    timing = _PhaseTimer(run / TIMING_FILE)
     if not _cell_finished(run, task):
         workers = int(table.data.get("workers", 1))
         for t in _group_tasks(train_task, "train"):
@@ -264,19 +265,51 @@ def run_cell(table: Table, row: Row, task: str, demos: int, seed: int, out: Path
         _ensure_demos(data_dir, task, "val", int(table.data["val"]), workers, parallel, progress)
         _ensure_demos(data_dir, task, "test", int(table.data["test"]), workers, parallel, progress)
         settings = {**table.train, **row.train}
+        timing.lap("demos")
         tr.train(row.preset, train_task, demos, int(settings["steps"]), run,
                  batch_size=int(settings.get("batch_size", 1)), overrides=table.overrides + row.overrides,
                  data_dir=data_dir, seed=seed, save_steps=settings.get("save_steps"),
                  amp=settings.get("amp"), progress=progress)
+        timing.lap("train")
         ev.evaluate(run, task, "val", int(table.eval["val_episodes"]), "all", data_dir=data_dir,
                     workers=int(table.eval.get("workers", 1)), progress=progress, **parallel)
+        timing.lap("val")
         ev.evaluate(run, task, "test", int(table.eval["test_episodes"]), "best", data_dir=data_dir,
                     workers=int(table.eval.get("workers", 1)), progress=progress, **parallel)
+        timing.lap("test")
     val = ckpt.read_json(ev.summary_path(run, task, "val"))
     test = ckpt.read_json(ev.summary_path(run, task, "test"))
     rec.update({"status": "done", "best_step": val["best"]["step"], "val": val["best"]["score"],
-                "test": test["selected"]["score"]})
+                "test": test["selected"]["score"], "seconds": timing.read()})
     return rec
+
+
+#: Wall seconds of each phase of a cell, summed over the invocations that ran it (in its run folder).
+TIMING_FILE = "ablate-seconds.json"
+
+
+class _PhaseTimer:
+    """Adds the wall time since the previous lap to a phase's total in ``path`` (atomically), so a
+    cell resumed over several invocations reports the time all of them spent on it."""
+
+    def __init__(self, path: Path):
+        import time
+
+        self.path, self._clock = path, time.perf_counter
+        self._last = self._clock()
+
+    def read(self) -> dict:
+        if not self.path.is_file():
+            return {}
+        return {k: float(v) for k, v in ckpt.read_json(self.path).items()}
+
+    def lap(self, phase: str) -> None:
+        now = self._clock()
+        totals = self.read()
+        totals[phase] = totals.get(phase, 0.0) + (now - self._last)
+        self._last = now
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        ckpt.atomic_write_json(self.path, totals)
 
 
 def run_table(table: Table, out: str | Path, data_dir: str | Path | None = None,
