@@ -1,9 +1,18 @@
-"""Tables of experiments: ``cliport ablate ablations/TABLE.yaml [--scale small] [--out DIR]``.
+"""Tables of experiments: ``cliport ablate ablations/TABLE.yaml [--scale SCALE] [--out DIR]``.
 
 A table file names the rows (methods: a preset, a label, optional spec overrides and a
 training task for multi-task rows), the tasks (columns), the demo counts, the seeds, the
-training length and the number of evaluation episodes. A ``scales`` block holds named
-variants (``small``) whose keys override the top level.
+training length, the number of evaluation episodes, and the paper's reported score of every
+cell (``paper``). A ``scales`` block holds named variants whose keys override the top level:
+
+* ``smoke``: proves the pipeline in minutes; its scores are expected to be near 0 (``small`` is
+  an alias kept for old command lines);
+* ``cpu``: a table that learns on a 2-core CPU (the CPU training recipe, few tasks and steps);
+* ``gpu``: about a day on one GPU;
+* ``paper``: the paper's own steps and 100 evaluation episodes (the top level of the file).
+
+A scale's ``description`` is printed in the table's header; ``recipe: cpu`` trains every row with
+:data:`cliport.quickstart.CPU_RECIPE` and says so.
 
 Every cell (row x task x demos x seed) goes through the paper's four phases:
 
@@ -13,13 +22,17 @@ Every cell (row x task x demos x seed) goes through the paper's four phases:
 4. test: the best validation checkpoint is scored on the test scenes.
 
 A cell is finished when its test summary exists (``RUN/eval/<task>/test/summary.json`` with a
-selected checkpoint); finished cells are skipped, so an interrupted table resumes. Cells whose
-row trains on a group (``train_task: multi-language-conditioned``) share one run per demo count
-and seed.
+selected checkpoint); finished cells are skipped, so an interrupted table resumes, and
+``--tasks``/``--demos`` run part of a table now and the rest later. Cells whose row trains on a
+group (``train_task: multi-language-conditioned``) share one run per demo count and seed. Each
+cell's wall seconds per phase are kept in ``RUN/ablate-seconds.json``.
 
-Outputs in ``OUT``: ``table.md`` and ``table.csv`` (methods as rows, task x demos as columns,
-mean and spread over seeds, as in the paper), ``cells.csv`` (one line per cell and seed),
-``average.png`` (mean score vs demos per method, the paper's average plot) and ``cells.json``.
+Outputs in ``OUT``, written from every finished cell of the table: ``table.md`` (the printed
+table: per cell ours with its 95 % interval over the episodes pooled across seeds
+(:mod:`cliport.intervals`), the paper's score and the difference, under a header naming the
+scale, recipe, episodes and machine), ``cells.csv`` (the same columns), ``table.csv`` (methods as
+rows, task x demos as columns, ours and the paper's), ``average.png`` (mean score vs demos per
+method, the paper's points as hollow markers) and ``cells.json`` (everything, per seed).
 """
 from __future__ import annotations
 
@@ -27,6 +40,7 @@ import copy
 import csv
 import io
 import json
+import math
 import sys
 import traceback
 from dataclasses import dataclass, field
@@ -39,14 +53,31 @@ from cliport import checkpoint as ckpt
 from cliport import train as _train  # noqa: F401  (imports torch._dynamo before any simulator; see train.py)
 from cliport.errors import CliportError
 
-__all__ = ["Table", "load_table", "run_table", "write_outputs", "main", "TableError"]
+__all__ = ["Table", "load_table", "run_table", "write_outputs", "main", "TableError", "table_cells",
+           "SCALE_ALIASES", "RECIPES"]
 
 TOP_KEYS = {"name", "title", "description", "rows", "tasks", "demos", "seeds", "train", "eval",
-            "data", "overrides", "scales", "split"}
-ROW_KEYS = {"label", "preset", "overrides", "train_task", "train", "note", "tasks"}
+            "data", "overrides", "scales", "split", "paper", "recipe"}
+ROW_KEYS = {"label", "preset", "overrides", "train_task", "train", "note", "tasks", "paper"}
 TRAIN_KEYS = {"steps", "batch_size", "save_steps", "amp"}
 EVAL_KEYS = {"val_episodes", "test_episodes", "workers"}
 DATA_KEYS = {"train", "val", "test", "workers"}
+PAPER_KEYS = {"demos", "scores"}
+
+#: Old scale names -> their current names (the alias is accepted with a note).
+SCALE_ALIASES = {"small": "smoke"}
+#: The scale that means the file's top level (the paper's settings), unless the file defines it.
+PAPER_SCALE = "paper"
+
+
+def _cpu_recipe() -> list[str]:
+    from cliport.quickstart import CPU_RECIPE
+
+    return list(CPU_RECIPE)
+
+
+#: ``recipe:`` names -> the spec overrides every row trains with (and the header names).
+RECIPES = {"cpu": _cpu_recipe}
 
 
 class TableError(CliportError, ValueError):
@@ -61,6 +92,11 @@ class Row:
     train_task: str | None = None  # a group (may contain "{task}"); None: train on the column's task
     train: dict = field(default_factory=dict)
     tasks: list[str] | None = None  # the columns this row has (None: all); others show "–"
+    paper: str | None = None  # the paper's row this one is compared with (None: the same label)
+
+    @property
+    def paper_label(self) -> str:
+        return self.paper or self.label
 
 
 @dataclass
@@ -78,6 +114,19 @@ class Table:
     source: Path
     scale: str | None = None
     split: str = "test"
+    description: str | None = None
+    recipe: str | None = None
+    #: the paper's reported scores: paper row label -> task -> demos -> score (only reported cells)
+    paper: dict = field(default_factory=dict)
+    scale_note: str | None = None  # e.g. that an alias was used
+    paper_split: str = "test"  # which split the paper's numbers score (the file's top-level split)
+    paper_steps: int | None = None  # the paper's training steps (the file's top-level train.steps)
+
+    def paper_score(self, row: Row, task: str, demos: int) -> float | None:
+        return self.paper.get(row.paper_label, {}).get(task, {}).get(demos)
+
+    def row_has(self, row: Row, task: str) -> bool:
+        return row.tasks is None or task in row.tasks
 
 
 def _err(path: Path, where: str, msg: str) -> TableError:
@@ -100,8 +149,69 @@ def _check_keys(node: dict, allowed: set, path: Path, where: str) -> None:
         raise _err(path, where, f"unknown field(s) {', '.join(extra)}; expected {', '.join(sorted(allowed))}")
 
 
+def _number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _paper_scores(raw, path: Path, labels: set[str], tasks: set[str]) -> dict:
+    """Check the ``paper`` block of the file's top level; returns label -> task -> demos -> score."""
+    if raw is None:
+        return {}
+    if not isinstance(raw, dict):
+        raise _err(path, "paper", "expected a mapping with 'demos' and 'scores'")
+    _check_keys(raw, PAPER_KEYS, path, "paper")
+    demos = raw.get("demos")
+    if not isinstance(demos, list) or not demos or not all(isinstance(d, int) and d > 0 for d in demos):
+        raise _err(path, "paper.demos", "expected a list of positive demo counts")
+    scores = raw.get("scores")
+    if not isinstance(scores, dict):
+        raise _err(path, "paper.scores", "expected a mapping: row label -> task -> one score per paper.demos")
+    out: dict = {}
+    for label, per_task in scores.items():
+        where = f"paper.scores.{label}"
+        if label not in labels:
+            raise _err(path, where, f"no row has this label (rows: {', '.join(sorted(labels))})")
+        if not isinstance(per_task, dict):
+            raise _err(path, where, "expected a mapping: task -> one score per paper.demos")
+        for task, values in per_task.items():
+            if task not in tasks:
+                raise _err(path, f"{where}.{task}", "not a task of this table")
+            if not isinstance(values, list) or len(values) != len(demos):
+                raise _err(path, f"{where}.{task}", f"expected {len(demos)} scores (one per paper.demos {demos})")
+            for d, v in zip(demos, values):
+                if v is None:
+                    continue
+                if not _number(v) or not 0 <= v <= 100:
+                    raise _err(path, f"{where}.{task}", f"scores are percentages in [0, 100] or null, got {v!r}")
+                out.setdefault(str(label), {}).setdefault(str(task), {})[int(d)] = float(v)
+    return out
+
+
+def _resolve_scale(raw: dict, path: Path, scale: str | None) -> tuple[str | None, dict | None, str | None]:
+    """(scale name, its override mapping or None for the top level, a note to print)."""
+    if scale is None:
+        return None, None, None
+    scales = raw.get("scales") or {}
+    if not isinstance(scales, dict):
+        raise _err(path, "scales", "expected a mapping of scale name -> overrides")
+    note = None
+    if scale not in scales and scale in SCALE_ALIASES and SCALE_ALIASES[scale] in scales:
+        note = f"scale {scale!r} is now called {SCALE_ALIASES[scale]!r}; running {SCALE_ALIASES[scale]!r}"
+        scale = SCALE_ALIASES[scale]
+    if scale not in scales:
+        if scale == PAPER_SCALE:
+            return scale, None, None
+        have = list(scales) + ([PAPER_SCALE] if PAPER_SCALE not in scales else [])
+        raise _err(path, "scales", f"no scale {scale!r} (have {', '.join(have)})")
+    override = scales[scale]
+    if not isinstance(override, dict):
+        raise _err(path, f"scales.{scale}", "expected a mapping")
+    _check_keys(override, TOP_KEYS - {"scales", "name", "paper"}, path, f"scales.{scale}")
+    return scale, override, note
+
+
 def load_table(path: str | Path, scale: str | None = None) -> Table:
-    """Read and check a table file; ``scale`` selects a ``scales`` entry."""
+    """Read and check a table file; ``scale`` selects a ``scales`` entry (``paper``: the top level)."""
     path = Path(path)
     try:
         raw = yaml.safe_load(path.read_text())
@@ -113,22 +223,15 @@ def load_table(path: str | Path, scale: str | None = None) -> Table:
         raise TableError(f"{path}: a table file must hold a mapping")
     _check_keys(raw, TOP_KEYS, path, "top level")
     node = copy.deepcopy(raw)
-    if scale is not None:
-        scales = raw.get("scales") or {}
-        if scale not in scales:
-            raise _err(path, "scales", f"no scale {scale!r} (have {', '.join(scales) or 'none'})")
-        override = scales[scale]
-        if not isinstance(override, dict):
-            raise _err(path, f"scales.{scale}", "expected a mapping")
-        _check_keys(override, TOP_KEYS - {"scales", "name"}, path, f"scales.{scale}")
-        for key, value in override.items():
-            if key in ("train", "eval", "data") and isinstance(value, dict):
-                node[key] = {**(node.get(key) or {}), **value}
-            elif key == "overrides":
-                node[key] = _overrides_list(node.get(key), path, "overrides") + _overrides_list(
-                    value, path, f"scales.{scale}.overrides")
-            else:
-                node[key] = value
+    scale, override, scale_note = _resolve_scale(raw, path, scale)
+    for key, value in (override or {}).items():
+        if key in ("train", "eval", "data") and isinstance(value, dict):
+            node[key] = {**(node.get(key) or {}), **value}
+        elif key == "overrides":
+            node[key] = _overrides_list(node.get(key), path, "overrides") + _overrides_list(
+                value, path, f"scales.{scale}.overrides")
+        else:
+            node[key] = value
     for key in ("rows", "tasks", "demos"):
         if not node.get(key):
             raise _err(path, key, "missing or empty")
@@ -143,7 +246,8 @@ def load_table(path: str | Path, scale: str | None = None) -> Table:
         rows.append(Row(label=str(r.get("label", r["preset"])), preset=str(r["preset"]),
                         overrides=_overrides_list(r.get("overrides"), path, f"{where}.overrides"),
                         train_task=r.get("train_task"), train=dict(train),
-                        tasks=None if r.get("tasks") is None else [str(t) for t in r["tasks"]]))
+                        tasks=None if r.get("tasks") is None else [str(t) for t in r["tasks"]],
+                        paper=None if r.get("paper") is None else str(r["paper"])))
     labels = [r.label for r in rows]
     if len(set(labels)) != len(labels):
         raise _err(path, "rows", "row labels must be unique")
@@ -169,10 +273,32 @@ def load_table(path: str | Path, scale: str | None = None) -> Table:
     split = node.get("split", "test")
     if split not in ("val", "test"):
         raise _err(path, "split", "expected val or test (which split the table reports)")
+    recipe = node.get("recipe")
+    if recipe is not None and recipe not in RECIPES:
+        raise _err(path, "recipe" if scale is None else f"scales.{scale}.recipe",
+                   f"unknown recipe {recipe!r} (have {', '.join(RECIPES)})")
+    # The paper's numbers belong to the file's own (paper-scale) rows and tasks; a scale's rows
+    # find theirs through their label or their 'paper' field.
+    top_labels = {str(r.get("label", r.get("preset"))) for r in raw.get("rows") or [] if isinstance(r, dict)}
+    paper = _paper_scores(raw.get("paper"), path, top_labels, {str(t) for t in raw.get("tasks") or []})
+    for i, row in enumerate(rows):
+        if row.paper is not None and row.paper not in top_labels:
+            raise _err(path, f"rows[{i}].paper", f"no row of the paper's table has the label {row.paper!r}")
+    # A scale says what it is in its own words; the top level's description is the paper scale's.
+    description = raw.get("description") if override is None else override.get("description")
     return Table(name=str(node.get("name", path.stem)), title=str(node.get("title", path.stem)),
                  rows=rows, tasks=[str(t) for t in node["tasks"]], demos=list(demos), seeds=list(seeds),
                  train=train, eval=ev, data=data, overrides=_overrides_list(node.get("overrides"), path, "overrides"),
-                 source=path, scale=scale, split=split)
+                 source=path, scale=scale, split=split,
+                 description=None if description is None else " ".join(str(description).split()),
+                 recipe=recipe, paper=paper, scale_note=scale_note, paper_split=str(raw.get("split", "test")),
+                 paper_steps=(raw.get("train") or {}).get("steps"))
+
+
+def cell_overrides(table: Table, row: Row) -> list[str]:
+    """The spec overrides a row's cells train with: the recipe's, the table's, the row's."""
+    recipe = RECIPES[table.recipe]() if table.recipe else []
+    return recipe + table.overrides + row.overrides
 
 
 # ----------------------------------------------------------------------------- running
@@ -239,6 +365,71 @@ def _cell_finished(run: Path, task: str) -> bool:
         return False
 
 
+#: Wall seconds of each phase of a cell, summed over the invocations that ran it (in its run folder).
+TIMING_FILE = "ablate-seconds.json"
+
+
+class _PhaseTimer:
+    """Adds the wall time since the previous lap to a phase's total in ``path`` (atomically), so a
+    cell resumed over several invocations reports the time all of them spent on it; it also
+    records the machine that ran each phase."""
+
+    def __init__(self, path: Path):
+        import time
+
+        self.path, self._clock = path, time.perf_counter
+        self._last = self._clock()
+
+    def read(self) -> dict:
+        if not self.path.is_file():
+            return {}
+        return {k: float(v) for k, v in ckpt.read_json(self.path).items() if k != "machines"}
+
+    def machines(self) -> list[str]:
+        if not self.path.is_file():
+            return []
+        return list(ckpt.read_json(self.path).get("machines", []))
+
+    def lap(self, phase: str) -> None:
+        from cliport.machine import machine_description
+
+        now = self._clock()
+        totals = self.read()
+        totals[phase] = totals.get(phase, 0.0) + (now - self._last)
+        self._last = now
+        machines = self.machines()
+        if (here := machine_description()) not in machines:
+            machines.append(here)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        ckpt.atomic_write_json(self.path, {**totals, "machines": machines})
+
+
+def _episode_scores(run: Path, task: str, split: str, step: int) -> list[float]:
+    from cliport.evaluate import result_path
+
+    return [float(e["score"]) for e in ckpt.read_json(result_path(run, task, split, step))["episodes"]]
+
+
+def finished_record(table: Table, row: Row, task: str, demos: int, seed: int, out: Path) -> dict | None:
+    """The record of a finished cell, read from its run folder (None when it is not finished)."""
+    from cliport import evaluate as ev
+
+    run = run_dir_for(out, row, task, demos, seed)
+    if not _cell_finished(run, task):
+        return None
+    val = ckpt.read_json(ev.summary_path(run, task, "val"))
+    test = ckpt.read_json(ev.summary_path(run, task, "test"))
+    best, selected = int(val["best"]["step"]), int(test["selected"]["step"])
+    timer = _PhaseTimer(run / TIMING_FILE)
+    return {"row": row.label, "preset": row.preset, "task": task, "demos": demos, "seed": seed,
+            "run": str(run.relative_to(out)), "status": "done", "best_step": best,
+            "val": float(val["best"]["score"]), "test": float(test["selected"]["score"]),
+            "scores": {"val": _episode_scores(run, task, "val", best),
+                       "test": _episode_scores(run, task, "test", selected)},
+            "val_curve": {str(k): float(v) for k, v in sorted(val.get("scores", {}).items(), key=lambda kv: int(kv[0]))},
+            "seconds": timer.read(), "machines": timer.machines()}
+
+
 def run_cell(table: Table, row: Row, task: str, demos: int, seed: int, out: Path, data_dir: Path,
              progress: bool = True, parallel: dict | None = None) -> dict:
     """All four phases of one cell; returns its record. ``parallel`` (``backend``, ``address``,
@@ -248,8 +439,6 @@ def run_cell(table: Table, row: Row, task: str, demos: int, seed: int, out: Path
     from cliport import train as tr
 
     run = run_dir_for(out, row, task, demos, seed)
-    rec = {"row": row.label, "preset": row.preset, "task": task, "demos": demos, "seed": seed,
-           "run": str(run.relative_to(out))}
     available = _available_tasks()
     train_task = train_task_for(row, task)
     if available is not None and task not in available:
@@ -267,7 +456,7 @@ def run_cell(table: Table, row: Row, task: str, demos: int, seed: int, out: Path
         settings = {**table.train, **row.train}
         timing.lap("demos")
         tr.train(row.preset, train_task, demos, int(settings["steps"]), run,
-                 batch_size=int(settings.get("batch_size", 1)), overrides=table.overrides + row.overrides,
+                 batch_size=int(settings.get("batch_size", 1)), overrides=cell_overrides(table, row),
                  data_dir=data_dir, seed=seed, save_steps=settings.get("save_steps"),
                  amp=settings.get("amp"), progress=progress)
         timing.lap("train")
@@ -277,110 +466,199 @@ def run_cell(table: Table, row: Row, task: str, demos: int, seed: int, out: Path
         ev.evaluate(run, task, "test", int(table.eval["test_episodes"]), "best", data_dir=data_dir,
                     workers=int(table.eval.get("workers", 1)), progress=progress, **parallel)
         timing.lap("test")
-    val = ckpt.read_json(ev.summary_path(run, task, "val"))
-    test = ckpt.read_json(ev.summary_path(run, task, "test"))
-    rec.update({"status": "done", "best_step": val["best"]["step"], "val": val["best"]["score"],
-                "test": test["selected"]["score"], "seconds": timing.read()})
-    return rec
+    return finished_record(table, row, task, demos, seed, out)
 
 
-#: Wall seconds of each phase of a cell, summed over the invocations that ran it (in its run folder).
-TIMING_FILE = "ablate-seconds.json"
-
-
-class _PhaseTimer:
-    """Adds the wall time since the previous lap to a phase's total in ``path`` (atomically), so a
-    cell resumed over several invocations reports the time all of them spent on it."""
-
-    def __init__(self, path: Path):
-        import time
-
-        self.path, self._clock = path, time.perf_counter
-        self._last = self._clock()
-
-    def read(self) -> dict:
-        if not self.path.is_file():
-            return {}
-        return {k: float(v) for k, v in ckpt.read_json(self.path).items()}
-
-    def lap(self, phase: str) -> None:
-        now = self._clock()
-        totals = self.read()
-        totals[phase] = totals.get(phase, 0.0) + (now - self._last)
-        self._last = now
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        ckpt.atomic_write_json(self.path, totals)
+def table_cells(table: Table) -> list[tuple[Row, str, int, int]]:
+    """Every (row, task, demos, seed) of the table, in the order they run and print."""
+    return [(row, task, demos, seed) for row in table.rows for task in table.tasks if table.row_has(row, task)
+            for demos in table.demos for seed in table.seeds]
 
 
 def run_table(table: Table, out: str | Path, data_dir: str | Path | None = None,
-              progress: bool = True, parallel: dict | None = None) -> list[dict]:
-    """Run (or resume) every cell, then write the outputs. Returns the cell records."""
+              progress: bool = True, parallel: dict | None = None, tasks: list[str] | None = None,
+              demos: list[int] | None = None) -> list[dict]:
+    """Run (or resume) the cells, then write the outputs; returns a record for every cell of the
+    table. ``tasks`` and ``demos`` run only those columns now; the other cells are reported as
+    they stand (finished ones with their scores, the rest as not run)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     data_dir = Path(data_dir) if data_dir is not None else out / "data"
-    cells = []
-    total = sum(1 for r in table.rows for t in table.tasks if r.tasks is None or t in r.tasks) \
-        * len(table.demos) * len(table.seeds)
-    i = 0
-    for row in table.rows:
-        for task in table.tasks:
-            for demos in table.demos:
-                for seed in table.seeds:
-                    if row.tasks is not None and task not in row.tasks:
-                        continue
-                    i += 1
-                    print(f"[{i}/{total}] {row.label} | {task} | {demos} demos | seed {seed}", flush=True)
-                    try:
-                        cells.append(run_cell(table, row, task, demos, seed, out, data_dir, progress, parallel))
-                    except Exception as e:  # a failed cell is recorded and reported, never hidden
-                        msg = f"{type(e).__name__}: {e}"
-                        print(f"  FAILED: {msg}", file=sys.stderr, flush=True)
-                        if not isinstance(e, RuntimeError) or "task not available" not in str(e):
-                            traceback.print_exc()
-                        cells.append({"row": row.label, "preset": row.preset, "task": task, "demos": demos,
-                                      "seed": seed, "status": "failed", "error": msg})
-                    write_outputs(table, cells, out)
-    write_outputs(table, cells, out)
-    return cells
+    for name, chosen, have in (("--tasks", tasks, table.tasks), ("--demos", demos, table.demos)):
+        unknown = sorted(set(chosen or []) - set(have), key=str)
+        if unknown:
+            raise TableError(f"{table.source}: {name}: {', '.join(map(str, unknown))} not in the table "
+                             f"(it has {', '.join(map(str, have))})")
+    every = table_cells(table)
+    todo = [c for c in every if (tasks is None or c[1] in tasks) and (demos is None or c[2] in demos)]
+    records: dict[tuple, dict] = {}
+
+    def report() -> list[dict]:
+        cells = []
+        for row, task, d, seed in every:
+            key = (row.label, task, d, seed)
+            rec = records.get(key) or finished_record(table, row, task, d, seed, out)
+            cells.append(rec or {"row": row.label, "preset": row.preset, "task": task, "demos": d,
+                                 "seed": seed, "status": "not run"})
+        write_outputs(table, cells, out)
+        return cells
+
+    for i, (row, task, d, seed) in enumerate(todo, 1):
+        print(f"[{i}/{len(todo)}] {row.label} | {task} | {d} demos | seed {seed}", flush=True)
+        try:
+            records[(row.label, task, d, seed)] = run_cell(table, row, task, d, seed, out, data_dir, progress,
+                                                           parallel)
+        except Exception as e:  # a failed cell is recorded and reported, never hidden
+            msg = f"{type(e).__name__}: {e}"
+            print(f"  FAILED: {msg}", file=sys.stderr, flush=True)
+            if not isinstance(e, RuntimeError) or "task not available" not in str(e):
+                traceback.print_exc()
+            records[(row.label, task, d, seed)] = {"row": row.label, "preset": row.preset, "task": task,
+                                                   "demos": d, "seed": seed, "status": "failed", "error": msg}
+        report()
+    return report()
 
 
 # ----------------------------------------------------------------------------- outputs
 
 
-def _stats(cells: list[dict], row: str, task: str, demos: int, key: str) -> tuple[float, float, int] | None:
-    vals = [c[key] for c in cells if c["row"] == row and c["task"] == task and c["demos"] == demos
-            and c.get("status") == "done"]
-    if not vals:
-        return None
-    return float(np.mean(vals)), float(np.std(vals)), len(vals)
+@dataclass
+class CellSummary:
+    """One printed cell: a row x task x demos, its seeds pooled."""
+    row: Row
+    task: str
+    demos: int
+    status: str  # done, partial (some seeds done), not run, failed, n/a (the row has no such column)
+    interval: object = None  # cliport.intervals.ScoreInterval of the reported split
+    paper: float | None = None
+    seeds_done: int = 0
+    errors: list[str] = field(default_factory=list)
+
+    @property
+    def difference(self) -> float | None:
+        if self.interval is None or self.paper is None:
+            return None
+        return self.interval.mean - self.paper
 
 
-def _fmt(stat) -> str:
-    if stat is None:
-        return "n/a"
-    mean, std, n = stat
-    return f"{mean:.1f}" if n == 1 else f"{mean:.1f} ± {std:.1f}"
+def summarize(table: Table, cells: list[dict], key: str | None = None) -> list[CellSummary]:
+    """The printed cells of ``table`` from the per-seed records ``cells`` (``key``: val or test)."""
+    from cliport.intervals import pooled_interval
+
+    key = key or table.split
+    out = []
+    for row in table.rows:
+        for task in table.tasks:
+            for d in table.demos:
+                paper = table.paper_score(row, task, d)
+                if not table.row_has(row, task):
+                    out.append(CellSummary(row, task, d, "n/a", paper=paper))
+                    continue
+                mine = [c for c in cells if c["row"] == row.label and c["task"] == task and c["demos"] == d]
+                done = [c for c in mine if c.get("status") == "done"]
+                errors = [c["error"] for c in mine if c.get("status") == "failed"]
+                if not done:
+                    status = "failed" if errors else "not run"
+                    out.append(CellSummary(row, task, d, status, paper=paper, errors=errors))
+                    continue
+                per_seed = [c["scores"][key] if "scores" in c else [c[key]] for c in done]
+                status = "done" if len(done) == len(table.seeds) else "partial"
+                out.append(CellSummary(row, task, d, status, pooled_interval(per_seed), paper, len(done), errors))
+    return out
 
 
-def markdown_table(table: Table, cells: list[dict], key: str | None = None, block: int = 3) -> str:
+COLUMNS = ["method", "task", "demos", "ours", "ci_low", "ci_high", "interval", "episodes", "seeds", "seed_sd",
+           "paper", "difference", "status"]
+HEADINGS = {"method": "Method", "task": "Task", "demos": "Demos", "ours": "Ours",
+            "interval": "95 % interval", "episodes": "Episodes", "seeds": "Seeds", "seed_sd": "Seed s.d.",
+            "paper": "Paper", "difference": "Ours − paper"}
+PRINTED = ["method", "task", "demos", "ours", "interval", "episodes", "seeds", "seed_sd", "paper", "difference"]
+
+
+def _f(value, digits: int = 1, sign: bool = False) -> str:
+    if value is None:
+        return ""
+    return f"{value:+.{digits}f}" if sign else f"{value:.{digits}f}"
+
+
+def cell_columns(c: CellSummary) -> dict:
+    """A printed cell's values, as strings, under :data:`COLUMNS`."""
+    iv = c.interval
+    ours = _f(iv.mean) if iv is not None else {"n/a": "–"}.get(c.status, c.status)
+    return {"method": c.row.label, "task": c.task, "demos": str(c.demos), "ours": ours,
+            "ci_low": _f(iv.low) if iv else "", "ci_high": _f(iv.high) if iv else "",
+            "interval": f"[{iv.low:.1f}, {iv.high:.1f}] {iv.method}" if iv else "",
+            "episodes": str(iv.episodes) if iv else "", "seeds": str(c.seeds_done) if iv else "",
+            "seed_sd": _f(iv.seed_std) if iv is not None and iv.seed_std is not None else "",
+            "paper": _f(c.paper), "difference": _f(c.difference, sign=True), "status": c.status}
+
+
+def _phase_minutes(cells: list[dict]) -> dict:
+    totals: dict = {}
+    for c in cells:
+        for phase, sec in (c.get("seconds") or {}).items():
+            totals[phase] = totals.get(phase, 0.0) + sec
+    return {k: v / 60 for k, v in totals.items()}
+
+
+def header_lines(table: Table, cells: list[dict], key: str | None = None) -> list[str]:
+    """What a reader needs to read the numbers: scale, recipe, episodes, machine, time."""
+    from cliport.machine import machine_description
+
+    key = key or table.split
+    scale = table.scale or PAPER_SCALE
+    lines = [f"Source: `{table.source.name}`, scale `{scale}`"
+             + (f" ({table.scale_note})" if table.scale_note else "") + "."]
+    if table.description:
+        lines.append(f"Scale: {table.description}")
+    if table.recipe:
+        lines.append(f"Recipe: `{table.recipe}`, not the paper's numerics: every row trains with "
+                     + ", ".join(f"`{o}`" for o in RECIPES[table.recipe]()) + ".")
+    else:
+        lines.append("Recipe: the paper's (each preset's own numerics).")
+    steps = table.train["steps"]
+    saves = table.train.get("save_steps")
+    lines.append(f"Training: {steps} steps at batch {table.train.get('batch_size', 1)}"
+                 + (f", checkpoints at steps {', '.join(map(str, saves))}" if saves else "")
+                 + f"; seeds {', '.join(map(str, table.seeds))}.")
+    if key == "test":
+        lines.append(f"Scores: test success, mean % over {table.eval['test_episodes']} test episodes per cell and "
+                     f"seed, of the checkpoint with the best mean over {table.eval['val_episodes']} val episodes.")
+    else:
+        lines.append(f"Scores: validation success of the best checkpoint, mean % over {table.eval['val_episodes']} "
+                     "val episodes per cell and seed (the best of several checkpoints: biased upwards).")
+    lines.append("95 % interval over the episodes pooled across seeds: Wilson where every episode scores 0 or 100, "
+                 "bootstrap (BCa) where the task gives partial credit; seed s.d. is the spread of the per-seed "
+                 "means (3 or more seeds).")
+    if table.paper:
+        steps = f" after {table.paper_steps} steps (single-task rows)" if table.paper_steps else ""
+        lines.append(f"Paper: the paper's reported {'validation' if table.paper_split == 'val' else 'test'} "
+                     f"score{steps}, over 100 episodes; ours − paper is the difference.")
+    machines = sorted({m for c in cells for m in c.get("machines", [])})
+    lines.append(f"Machine: {'; '.join(machines) if machines else machine_description()}.")
+    minutes = _phase_minutes(cells)
+    total = sum(minutes.values())
+    if total > 0:
+        evals = minutes.get("val", 0.0) + minutes.get("test", 0.0)
+        lines.append(f"Time (wall, summed over the finished cells): {total:.0f} min: "
+                     + ", ".join(f"{k} {v:.1f}" for k, v in minutes.items())
+                     + f" min; evaluation (val + test) {100 * evals / total:.0f} % of it.")
+    return lines
+
+
+def markdown_table(table: Table, cells: list[dict], key: str | None = None) -> str:
     key = key or table.split
     lines = [f"# {table.title}", ""]
-    scale = f", scale `{table.scale}`" if table.scale else ""
-    lines.append(f"{'Test' if key == 'test' else 'Validation'} success scores (mean % over "
-                 f"{table.eval[key + '_episodes']} episodes; ± is the standard deviation over "
-                 f"{len(table.seeds)} seed(s)) vs. number of training demonstrations. "
-                 f"Source: `{table.source.name}`{scale}.")
+    for line in header_lines(table, cells, key):
+        lines.extend([line, ""])
+    lines.append("| " + " | ".join(HEADINGS[c] for c in PRINTED) + " |")
+    lines.append("|" + "|".join(["---", "---"] + ["---:"] * (len(PRINTED) - 2)) + "|")
+    for c in summarize(table, cells, key):
+        if c.status == "n/a":
+            continue
+        values = cell_columns(c)
+        lines.append("| " + " | ".join(values[k] for k in PRINTED) + " |")
     lines.append("")
-    for start in range(0, len(table.tasks), block):
-        tasks = table.tasks[start:start + block]
-        header = ["Method"] + [f"{t} ({d})" if j == 0 else f"({d})" for t in tasks for j, d in enumerate(table.demos)]
-        lines.append("| " + " | ".join(header) + " |")
-        lines.append("|" + "|".join(["---"] + [":---:"] * (len(header) - 1)) + "|")
-        for row in table.rows:
-            vals = [_fmt(_stats(cells, row.label, t, d, key)) if row.tasks is None or t in row.tasks else "–"
-                    for t in tasks for d in table.demos]
-            lines.append("| " + " | ".join([row.label] + vals) + " |")
-        lines.append("")
     failed = [c for c in cells if c.get("status") == "failed"]
     if failed:
         lines.append("Failed cells:")
@@ -391,65 +669,68 @@ def markdown_table(table: Table, cells: list[dict], key: str | None = None, bloc
     return "\n".join(lines)
 
 
+def cells_csv(table: Table, cells: list[dict], key: str | None = None) -> str:
+    """The printed table's columns, one line per cell (seeds pooled), bounds as numbers."""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=COLUMNS, lineterminator="\n")
+    w.writeheader()
+    for c in summarize(table, cells, key):
+        if c.status != "n/a":
+            w.writerow(cell_columns(c))
+    return buf.getvalue()
+
+
 def csv_table(table: Table, cells: list[dict], key: str | None = None) -> str:
-    key = key or table.split
+    """Methods as rows, task x demos as columns (the paper's layout): ours, then the paper's."""
+    summary = {(c.row.label, c.task, c.demos): c for c in summarize(table, cells, key)}
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["method"] + [t for t in table.tasks for _ in table.demos])
     w.writerow(["demos"] + [d for _ in table.tasks for d in table.demos])
     for row in table.rows:
-        vals = []
-        for t in table.tasks:
-            for d in table.demos:
-                s = _stats(cells, row.label, t, d, key)
-                vals.append("" if s is None else f"{s[0]:.2f}")
-        w.writerow([row.label] + vals)
+        w.writerow([row.label] + [_f(summary[(row.label, t, d)].interval.mean, 2)
+                                  if summary[(row.label, t, d)].interval else ""
+                                  for t in table.tasks for d in table.demos])
     for row in table.rows:
-        vals = []
-        for t in table.tasks:
-            for d in table.demos:
-                s = _stats(cells, row.label, t, d, key)
-                vals.append("" if s is None else f"{s[1]:.2f}")
-        w.writerow([f"{row.label} (std)"] + vals)
-    return buf.getvalue()
-
-
-def cells_csv(cells: list[dict]) -> str:
-    buf = io.StringIO()
-    cols = ["row", "preset", "task", "demos", "seed", "status", "best_step", "val", "test", "run", "error"]
-    w = csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore", lineterminator="\n")
-    w.writeheader()
-    for c in cells:
-        w.writerow({k: c.get(k, "") for k in cols})
+        w.writerow([f"{row.label} (paper)"] + [_f(table.paper_score(row, t, d), 1) if table.row_has(row, t) else ""
+                                               for t in table.tasks for d in table.demos])
     return buf.getvalue()
 
 
 def average_plot(table: Table, cells: list[dict], path: Path, key: str | None = None) -> None:
-    """Mean score over tasks vs demos, one line per method; seen and unseen tasks in separate
-    panels when the table has both (the paper's average plot). A point is drawn only when every
-    task of the panel that the row covers has a score."""
+    """Mean score over tasks vs demos, one line per method, the paper's means as hollow markers;
+    seen and unseen tasks in separate panels when the table has both (the paper's average plot).
+    A point is drawn only when every task of the panel that the row covers has a score."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     key = key or table.split
+    summary = {(c.row.label, c.task, c.demos): c for c in summarize(table, cells, key)}
     groups = {"seen": [t for t in table.tasks if "unseen" not in t],
               "unseen": [t for t in table.tasks if "unseen" in t]}
     groups = {k: v for k, v in groups.items() if v}
-    fig = Figure(figsize=(5 * len(groups), 4))
+    fig = Figure(figsize=(5.5 * len(groups), 4.2))
     FigureCanvasAgg(fig)
     axes = fig.subplots(1, len(groups), squeeze=False)
     for ax, (name, tasks) in zip(axes[0], groups.items()):
-        for row in table.rows:
-            xs, ys = [], []
-            covered = [t for t in tasks if row.tasks is None or t in row.tasks]
+        for i, row in enumerate(table.rows):
+            colour = f"C{i % 10}"
+            covered = [t for t in tasks if table.row_has(row, t)]
+            xs, ys, px, py = [], [], [], []
             for d in table.demos:
-                means = [s[0] for t in covered if (s := _stats(cells, row.label, t, d, key)) is not None]
-                # A point is the average over all of the row's tasks in the panel, or nothing.
+                means = [s.interval.mean for t in covered if (s := summary[(row.label, t, d)]).interval]
                 if covered and len(means) == len(covered):
                     xs.append(d)
                     ys.append(float(np.mean(means)))
+                paper = [table.paper_score(row, t, d) for t in covered]
+                if covered and all(p is not None for p in paper):
+                    px.append(d)
+                    py.append(float(np.mean(paper)))
             if xs:
-                ax.plot(xs, ys, marker="o", label=row.label)
+                ax.plot(xs, ys, marker="o", color=colour, label=f"{row.label} (ours)")
+            if px:
+                ax.plot(px, py, linestyle=":", marker="o", markerfacecolor="none", color=colour,
+                        label=f"{row.label} (paper)")
         if len(table.demos) > 1 and max(table.demos) / min(table.demos) >= 10:
             ax.set_xscale("log")
         ax.set_xticks(table.demos)
@@ -459,8 +740,9 @@ def average_plot(table: Table, cells: list[dict], path: Path, key: str | None = 
         ax.set_ylabel(f"average {key} score (%)")
         ax.set_title(f"{name} ({len(tasks)} task{'s' if len(tasks) != 1 else ''})")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.suptitle(table.title)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
+    fig.suptitle(f"{table.title}, scale {table.scale or PAPER_SCALE}", fontsize=10)
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=120)
@@ -471,9 +753,9 @@ def write_outputs(table: Table, cells: list[dict], out: Path) -> None:
     out = Path(out)
     ckpt.atomic_write_bytes(out / "table.md", markdown_table(table, cells).encode())
     ckpt.atomic_write_bytes(out / "table.csv", csv_table(table, cells).encode())
-    ckpt.atomic_write_bytes(out / "cells.csv", cells_csv(cells).encode())
+    ckpt.atomic_write_bytes(out / "cells.csv", cells_csv(table, cells).encode())
     ckpt.atomic_write_json(out / "cells.json", {"table": table.name, "scale": table.scale, "cells": cells})
-    if any(c.get("status") == "done" for c in cells):
+    if any(c.get("status") == "done" for c in cells) or table.paper:
         average_plot(table, cells, out / "average.png")
 
 
@@ -484,11 +766,20 @@ def main(argv: list[str] | None = None) -> int:
     from cliport.cli_util import add_data_root, add_output, command_parser
 
     p = command_parser("cliport ablate", "Run a table of experiments end to end: generate the missing demos, "
-                       "train, validate, test, and write the table (resumable: run it again to continue).",
-                       ["cliport ablate ablations/table1_language.yaml --scale small --out results/table1-small"])
+                       "train, validate, test, and write the table beside the paper's numbers (resumable: run "
+                       "it again to continue).",
+                       ["cliport ablate ablations/demo_conditioned.yaml --scale cpu --out results/demo-cpu",
+                        "cliport ablate ablations/table1_language.yaml --scale smoke --out results/table1-smoke"])
     p.add_argument("table", help="table file (ablations/*.yaml)")
-    p.add_argument("--scale", default=None, help="a scale from the file's 'scales' block, e.g. small")
-    add_output(p, "output folder: a run folder per cell, table.md, table.csv, average.png "
+    p.add_argument("--scale", default=None,
+                   help="a scale from the file's 'scales' block: smoke, cpu, gpu, or paper (the file's top level, "
+                        "the default)")
+    p.add_argument("--tasks", nargs="+", default=None, metavar="TASK", help="run only these columns now")
+    p.add_argument("--demos", nargs="+", type=int, default=None, metavar="N",
+                   help="run only these demo counts now")
+    p.add_argument("--report", action="store_true",
+                   help="run nothing: write and print the table from the cells finished so far")
+    add_output(p, "output folder: a run folder per cell, table.md, cells.csv, table.csv, average.png "
                   "(default: ablate-<name>[-<scale>])", default=None)
     add_data_root(p, "where the demos go and are reused from (default: OUT/data)", default=None)
     p.add_argument("--no-progress", action="store_true")
@@ -501,12 +792,21 @@ def main(argv: list[str] | None = None) -> int:
     except TableError as e:
         print(f"cliport ablate: {e}", file=sys.stderr)
         return 2
+    if table.scale_note:
+        print(f"cliport ablate: note: {table.scale_note}", file=sys.stderr)
+    if table.description:
+        print(f"scale {table.scale}: {table.description}", flush=True)
     out = Path(args.out or f"ablate-{table.name}" + (f"-{table.scale}" if table.scale else ""))
-    cells = run_table(table, out, args.data, progress=not args.no_progress,
-                      parallel={"backend": args.backend, "address": args.address, "max_retries": args.max_retries})
+    try:
+        cells = run_table(table, out, args.data, progress=not args.no_progress,
+                          parallel={"backend": args.backend, "address": args.address, "max_retries": args.max_retries},
+                          tasks=args.tasks, demos=[] if args.report else args.demos)
+    except TableError as e:
+        print(f"cliport ablate: {e}", file=sys.stderr)
+        return 2
     print(markdown_table(table, cells))
     failed = [c for c in cells if c.get("status") == "failed"]
-    print(f"results: {out / 'table.md'}, {out / 'table.csv'}, {out / 'average.png'}")
+    print(f"results: {out / 'table.md'}, {out / 'cells.csv'}, {out / 'table.csv'}, {out / 'average.png'}")
     if failed:
         print(f"{len(failed)} of {len(cells)} cells failed (listed in {out / 'table.md'})", file=sys.stderr)
         return 1
