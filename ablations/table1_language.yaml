@@ -174,3 +174,44 @@ scales:
     eval: {val_episodes: 2, test_episodes: 2}
     data: {train: 3, val: 2, test: 2, workers: 1}
     overrides: ["place.n_rotations=12"]
+  # Language tasks on a 2-core CPU: the Transporter-only row (which cannot ground colours, so its
+  # ceiling on put-block-in-bowl is about 50 %) and CLIPort, each trained once on the seen-colors
+  # train split (the unseen variant's train split holds the same colours) and tested on both
+  # variants. CLIPort uses the pretrained CLIP where it can be loaded (cached, or downloadable);
+  # offline it falls back to random-init frozen encoders and the header says so. Estimated on an
+  # AVX2-only 2-core CPU: about 45 min for the Transporter and 2.5 h for CLIPort (about 30 s a
+  # step); not run end to end here.
+  cpu:
+    description: >-
+      language tasks on a 2-core CPU: Transporter-only and CLIPort with the CPU recipe, 200 steps
+      from 10 demos on the seen-colors train split, tested on the seen and unseen variants; with
+      random-init encoders (offline) the CLIPort row tests the architecture, not CLIP's semantics.
+    recipe: cpu
+    rows:
+      - {label: Transporter-only, preset: transporter, train_task: put-block-in-bowl-seen-colors}
+      - {label: CLIPort (single), preset: cliport, train_task: put-block-in-bowl-seen-colors,
+         if_no_pretrained: ["streams.semantic.vision.weights=null", "streams.semantic.text.weights=null"]}
+    tasks: [put-block-in-bowl-seen-colors, put-block-in-bowl-unseen-colors]
+    demos: [10]
+    seeds: [0]
+    train: {steps: 200, batch_size: 1, save_steps: [100, 200]}
+    eval: {val_episodes: 20, test_episodes: 50, workers: 2}
+    data: {train: 10, val: 20, test: 50, workers: 2}
+  # About a day on one GPU (an estimate: no GPU was available to time it): Transporter-only and
+  # CLIPort with pretrained encoders on three seen/unseen pairs at 10 and 100 demos, 10K steps a
+  # cell (a twentieth of the paper's), 50 val episodes per checkpoint, 100 test episodes.
+  gpu:
+    description: >-
+      about a day on one GPU (an estimate, not measured): Transporter-only and CLIPort with
+      pretrained encoders, three seen/unseen task pairs, 10 and 100 demos, 10K steps with the
+      paper's numerics, 50 val / 100 test episodes.
+    rows:
+      - {label: Transporter-only, preset: transporter}
+      - {label: CLIPort (single), preset: cliport}
+    tasks: [put-block-in-bowl-seen-colors, put-block-in-bowl-unseen-colors,
+            stack-block-pyramid-seq-seen-colors, stack-block-pyramid-seq-unseen-colors,
+            packing-seen-google-objects-seq, packing-unseen-google-objects-seq]
+    demos: [10, 100]
+    train: {steps: 10000, batch_size: 1, save_steps: [2000, 5000, 10000]}
+    eval: {val_episodes: 50, test_episodes: 100, workers: 4}
+    data: {train: 100, val: 50, test: 100, workers: 4}

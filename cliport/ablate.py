@@ -58,7 +58,7 @@ __all__ = ["Table", "load_table", "run_table", "write_outputs", "main", "TableEr
 
 TOP_KEYS = {"name", "title", "description", "rows", "tasks", "demos", "seeds", "train", "eval",
             "data", "overrides", "scales", "split", "paper", "recipe"}
-ROW_KEYS = {"label", "preset", "overrides", "train_task", "train", "note", "tasks", "paper"}
+ROW_KEYS = {"label", "preset", "overrides", "train_task", "train", "note", "tasks", "paper", "if_no_pretrained"}
 TRAIN_KEYS = {"steps", "batch_size", "save_steps", "amp"}
 EVAL_KEYS = {"val_episodes", "test_episodes", "workers"}
 DATA_KEYS = {"train", "val", "test", "workers"}
@@ -93,6 +93,8 @@ class Row:
     train: dict = field(default_factory=dict)
     tasks: list[str] | None = None  # the columns this row has (None: all); others show "–"
     paper: str | None = None  # the paper's row this one is compared with (None: the same label)
+    #: overrides used instead of the pretrained weights where they cannot be loaded (offline)
+    if_no_pretrained: list[str] | None = None
 
     @property
     def paper_label(self) -> str:
@@ -121,6 +123,8 @@ class Table:
     scale_note: str | None = None  # e.g. that an alias was used
     paper_split: str = "test"  # which split the paper's numbers score (the file's top-level split)
     paper_steps: int | None = None  # the paper's training steps (the file's top-level train.steps)
+    #: row label -> why its pretrained weights could not be loaded (its if_no_pretrained is in use)
+    without_pretrained: dict = field(default_factory=dict)
 
     def paper_score(self, row: Row, task: str, demos: int) -> float | None:
         return self.paper.get(row.paper_label, {}).get(task, {}).get(demos)
@@ -247,7 +251,9 @@ def load_table(path: str | Path, scale: str | None = None) -> Table:
                         overrides=_overrides_list(r.get("overrides"), path, f"{where}.overrides"),
                         train_task=r.get("train_task"), train=dict(train),
                         tasks=None if r.get("tasks") is None else [str(t) for t in r["tasks"]],
-                        paper=None if r.get("paper") is None else str(r["paper"])))
+                        paper=None if r.get("paper") is None else str(r["paper"]),
+                        if_no_pretrained=None if r.get("if_no_pretrained") is None else _overrides_list(
+                            r["if_no_pretrained"], path, f"{where}.if_no_pretrained")))
     labels = [r.label for r in rows]
     if len(set(labels)) != len(labels):
         raise _err(path, "rows", "row labels must be unique")
@@ -296,9 +302,41 @@ def load_table(path: str | Path, scale: str | None = None) -> Table:
 
 
 def cell_overrides(table: Table, row: Row) -> list[str]:
-    """The spec overrides a row's cells train with: the recipe's, the table's, the row's."""
+    """The spec overrides a row's cells train with: the recipe's, the table's, the row's (and the
+    row's ``if_no_pretrained`` where :func:`check_pretrained` found its weights missing)."""
     recipe = RECIPES[table.recipe]() if table.recipe else []
-    return recipe + table.overrides + row.overrides
+    fallback = row.if_no_pretrained if row.label in table.without_pretrained else []
+    return recipe + table.overrides + row.overrides + list(fallback or [])
+
+
+def _probe_pretrained(preset: str, overrides: list[str]) -> None:
+    """Build the row's policy once: raises WeightsNotFoundError when a pretrained file is neither
+    cached nor downloadable. The frozen encoders stay in the process's shared copy for training."""
+    import gc
+
+    import cliport
+
+    policy = cliport.create_policy(preset, overrides)
+    del policy
+    gc.collect()
+
+
+def check_pretrained(table: Table, probe=_probe_pretrained) -> dict:
+    """For each row with ``if_no_pretrained``: can its pretrained weights be loaded here? Rows whose
+    weights cannot (no cache and no network) train with their ``if_no_pretrained`` overrides, in
+    run folders of their own, and the table's header says so. Returns ``table.without_pretrained``."""
+    from cliport.encoders import WeightsNotFoundError
+
+    for row in table.rows:
+        if row.if_no_pretrained is None or row.label in table.without_pretrained:
+            continue
+        try:
+            probe(row.preset, cell_overrides(table, row))
+        except WeightsNotFoundError as e:
+            table.without_pretrained[row.label] = str(e).split(":")[0]
+            print(f"cliport ablate: {row.label}: pretrained weights not available here ({e}); this row trains with "
+                  f"{' '.join(row.if_no_pretrained)} instead", file=sys.stderr, flush=True)
+    return table.without_pretrained
 
 
 # ----------------------------------------------------------------------------- running
@@ -308,9 +346,18 @@ def _slug(text: str) -> str:
     return "".join(c if c.isalnum() or c in "-_." else "_" for c in text)
 
 
-def run_dir_for(out: Path, row: Row, task: str, demos: int, seed: int) -> Path:
+#: The run-folder suffix of a row trained with its ``if_no_pretrained`` overrides.
+NO_PRETRAINED_SUFFIX = "-no-pretrained"
+
+
+def run_dir_for(out: Path, row: Row, task: str, demos: int, seed: int, pretrained: bool = True) -> Path:
     train_task = row.train_task.format(task=task) if row.train_task else task
-    return out / "runs" / _slug(row.label) / f"{train_task}-n{demos}-s{seed}"
+    label = _slug(row.label) + ("" if pretrained else NO_PRETRAINED_SUFFIX)
+    return out / "runs" / label / f"{train_task}-n{demos}-s{seed}"
+
+
+def _run_dir(table: Table, out: Path, row: Row, task: str, demos: int, seed: int) -> Path:
+    return run_dir_for(out, row, task, demos, seed, pretrained=row.label not in table.without_pretrained)
 
 
 def train_task_for(row: Row, task: str) -> str:
@@ -414,7 +461,7 @@ def finished_record(table: Table, row: Row, task: str, demos: int, seed: int, ou
     """The record of a finished cell, read from its run folder (None when it is not finished)."""
     from cliport import evaluate as ev
 
-    run = run_dir_for(out, row, task, demos, seed)
+    run = _run_dir(table, out, row, task, demos, seed)
     if not _cell_finished(run, task):
         return None
     val = ckpt.read_json(ev.summary_path(run, task, "val"))
@@ -427,7 +474,8 @@ def finished_record(table: Table, row: Row, task: str, demos: int, seed: int, ou
             "scores": {"val": _episode_scores(run, task, "val", best),
                        "test": _episode_scores(run, task, "test", selected)},
             "val_curve": {str(k): float(v) for k, v in sorted(val.get("scores", {}).items(), key=lambda kv: int(kv[0]))},
-            "seconds": timer.read(), "machines": timer.machines()}
+            "seconds": timer.read(), "machines": timer.machines(),
+            "pretrained": row.label not in table.without_pretrained}
 
 
 def run_cell(table: Table, row: Row, task: str, demos: int, seed: int, out: Path, data_dir: Path,
@@ -438,7 +486,7 @@ def run_cell(table: Table, row: Row, task: str, demos: int, seed: int, out: Path
     from cliport import evaluate as ev
     from cliport import train as tr
 
-    run = run_dir_for(out, row, task, demos, seed)
+    run = _run_dir(table, out, row, task, demos, seed)
     available = _available_tasks()
     train_task = train_task_for(row, task)
     if available is not None and task not in available:
@@ -491,6 +539,14 @@ def run_table(table: Table, out: str | Path, data_dir: str | Path | None = None,
                              f"(it has {', '.join(map(str, have))})")
     every = table_cells(table)
     todo = [c for c in every if (tasks is None or c[1] in tasks) and (demos is None or c[2] in demos)]
+    if todo:
+        check_pretrained(table)
+    else:  # nothing to run: report the folders that exist
+        for row in table.rows:
+            if row.if_no_pretrained is not None and row.label not in table.without_pretrained:
+                fallback = out / "runs" / (_slug(row.label) + NO_PRETRAINED_SUFFIX)
+                if fallback.is_dir() and not (out / "runs" / _slug(row.label)).is_dir():
+                    table.without_pretrained[row.label] = f"as its run folders {fallback} record"
     records: dict[tuple, dict] = {}
 
     def report() -> list[dict]:
@@ -634,6 +690,11 @@ def header_lines(table: Table, cells: list[dict], key: str | None = None) -> lis
         steps = f" after {table.paper_steps} steps (single-task rows)" if table.paper_steps else ""
         lines.append(f"Paper: the paper's reported {'validation' if table.paper_split == 'val' else 'test'} "
                      f"score{steps}, over 100 episodes; ours − paper is the difference.")
+    for label, why in table.without_pretrained.items():
+        row = next(r for r in table.rows if r.label == label)
+        lines.append(f"**{label}: without pretrained weights** ({why}; trained with "
+                     + ", ".join(f"`{o}`" for o in row.if_no_pretrained or []) + "). Its encoders are random and "
+                     "frozen: this row tests the architecture, not the pretrained model's semantics.")
     machines = sorted({m for c in cells for m in c.get("machines", [])})
     lines.append(f"Machine: {'; '.join(machines) if machines else machine_description()}.")
     minutes = _phase_minutes(cells)

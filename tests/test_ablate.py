@@ -50,9 +50,11 @@ def test_every_row_of_every_table_is_a_valid_spec(path, scale):
             if table.row_has(row, task) and any(d in (1, 10, 100, 1000) for d in table.demos):
                 assert any(table.paper_score(row, task, d) is not None for d in table.demos), (row.label, task)
     if scale in ("smoke", "cpu"):
-        # These scales run on a CPU: random-init (offline) encoders and a few hundred steps at most.
+        # These scales run on a CPU, offline: random-init encoders (where a row would use pretrained
+        # ones, its if_no_pretrained fallback) and a few hundred steps at most.
         assert table.train["steps"] <= 200 and table.eval["val_episodes"] <= 20
         assert table.description, "a CPU scale says what its numbers are"
+        table.without_pretrained = {r.label: "offline" for r in table.rows if r.if_no_pretrained is not None}
         for row in table.rows:
             resolved = json.dumps(cliport.load_spec(row.preset, ablate.cell_overrides(table, row)))
             assert '"openai"' not in resolved and "IMAGENET1K" not in resolved.upper()
@@ -274,6 +276,35 @@ def test_the_header_says_scale_recipe_episodes_machine_and_time():
     assert "| Transporter | block-insertion | 10 | 100.0 | [92.9, 100.0] wilson | 50 | 1 |  | 100.0 | +0.0 |" in md
     smoke = ablate.markdown_table(ablate.load_table(ROOT / "ablations" / "demo_conditioned.yaml", "smoke"), [])
     assert "near 0 are expected" in smoke and cpu_name() in smoke
+
+
+def test_rows_without_their_pretrained_weights_fall_back_and_say_so(tmp_path, capsys):
+    from cliport.encoders import WeightsNotFoundError
+
+    table = ablate.load_table(ROOT / "ablations" / "table1_language.yaml", "cpu")
+    cliport_row = next(r for r in table.rows if r.preset == "cliport")
+    with_weights = ablate.cell_overrides(table, cliport_row)
+    calls = []
+
+    def offline(preset, overrides):
+        calls.append(preset)
+        raise WeightsNotFoundError("CLIP RN50-quickgelu weights 'openai' are not available: no network")
+
+    assert ablate.check_pretrained(table, probe=offline) == {"CLIPort (single)": "CLIP RN50-quickgelu weights "
+                                                                                "'openai' are not available"}
+    assert calls == ["cliport"]  # only rows with a fallback are probed
+    assert "trains with streams.semantic.vision.weights=null" in capsys.readouterr().err
+    fallback = ablate.cell_overrides(table, cliport_row)
+    assert fallback[:len(with_weights)] == with_weights and fallback[-1] == "streams.semantic.text.weights=null"
+    run = ablate._run_dir(table, tmp_path, cliport_row, table.tasks[0], 10, 0)
+    assert run.parent.name == "CLIPort__single_-no-pretrained"   # never mixed with pretrained runs
+    md = ablate.markdown_table(table, [])
+    assert "**CLIPort (single): without pretrained weights**" in md and "tests the architecture" in md
+    # Where the weights load, the row keeps them.
+    online = ablate.load_table(ROOT / "ablations" / "table1_language.yaml", "cpu")
+    assert ablate.check_pretrained(online, probe=lambda preset, overrides: None) == {}
+    assert ablate.cell_overrides(online, cliport_row) == with_weights
+    assert "without pretrained" not in ablate.markdown_table(online, [])
 
 
 def test_run_table_filters_columns_and_reports_the_rest(tmp_path):
