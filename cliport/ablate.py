@@ -457,6 +457,19 @@ def _episode_scores(run: Path, task: str, split: str, step: int) -> list[float]:
     return [float(e["score"]) for e in ckpt.read_json(result_path(run, task, split, step))["episodes"]]
 
 
+def _train_renderer(run: Path) -> str | None:
+    """The renderer recorded in the manifest of the data a run trained on (None: not recorded)."""
+    from cliport import data
+
+    info = ckpt.read_json(run / "run.json")
+    if not info.get("data_dir"):
+        return None
+    folder = data.dataset_dir(info["data_dir"], info["task"], "train")
+    if not (folder / "manifest.json").is_file():
+        return None
+    return data.load_manifest(folder).get("renderer")
+
+
 def finished_record(table: Table, row: Row, task: str, demos: int, seed: int, out: Path) -> dict | None:
     """The record of a finished cell, read from its run folder (None when it is not finished)."""
     from cliport import evaluate as ev
@@ -475,7 +488,7 @@ def finished_record(table: Table, row: Row, task: str, demos: int, seed: int, ou
                        "test": _episode_scores(run, task, "test", selected)},
             "val_curve": {str(k): float(v) for k, v in sorted(val.get("scores", {}).items(), key=lambda kv: int(kv[0]))},
             "seconds": timer.read(), "machines": timer.machines(),
-            "pretrained": row.label not in table.without_pretrained}
+            "pretrained": row.label not in table.without_pretrained, "renderer": _train_renderer(run)}
 
 
 def run_cell(table: Table, row: Row, task: str, demos: int, seed: int, out: Path, data_dir: Path,
@@ -695,6 +708,11 @@ def header_lines(table: Table, cells: list[dict], key: str | None = None) -> lis
         lines.append(f"**{label}: without pretrained weights** ({why}; trained with "
                      + ", ".join(f"`{o}`" for o in row.if_no_pretrained or []) + "). Its encoders are random and "
                      "frozen: this row tests the architecture, not the pretrained model's semantics.")
+    renderers = sorted({c["renderer"] for c in cells if c.get("renderer")})
+    if renderers:
+        lines.append(f"Renderer of the demos and evaluation scenes: {', '.join(renderers)}"
+                     + (" (EGL's shading differs from TinyRenderer's, which made the original benchmark's images; "
+                        "docs/deviations.md)" if "egl" in renderers else "") + ".")
     machines = sorted({m for c in cells for m in c.get("machines", [])})
     lines.append(f"Machine: {'; '.join(machines) if machines else machine_description()}.")
     minutes = _phase_minutes(cells)
