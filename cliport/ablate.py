@@ -217,12 +217,15 @@ def _resolve_scale(raw: dict, path: Path, scale: str | None) -> tuple[str | None
 def load_table(path: str | Path, scale: str | None = None) -> Table:
     """Read and check a table file; ``scale`` selects a ``scales`` entry (``paper``: the top level)."""
     path = Path(path)
+    from cliport.io import load_yaml
+    from cliport.specs import _yaml_problem
+
     try:
-        raw = yaml.safe_load(path.read_text())
+        raw = load_yaml(path.read_text())
     except OSError as e:
         raise TableError(f"{path}: cannot read ({e.strerror or e})") from None
     except yaml.YAMLError as e:
-        raise TableError(f"{path}: not valid YAML ({e})") from None
+        raise TableError(f"{path}: not valid YAML{_yaml_problem(e)}") from None
     if not isinstance(raw, dict):
         raise TableError(f"{path}: a table file must hold a mapping")
     _check_keys(raw, TOP_KEYS, path, "top level")

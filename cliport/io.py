@@ -18,6 +18,53 @@ if TYPE_CHECKING:  # torch is imported where it is used, so `import cliport` sta
 
 
 
+def _strict_loader():
+    import yaml
+
+    class StrictLoader(yaml.SafeLoader):
+        """PyYAML's safe loader that refuses a mapping key given twice (PyYAML keeps the last)."""
+
+    def construct_mapping(loader, node, deep=False):
+        seen: dict = {}
+        for key_node, _ in node.value:
+            key = loader.construct_object(key_node, deep=True)
+            try:
+                first = seen.get(key)
+            except TypeError:  # an unhashable key: let PyYAML raise its own error
+                break
+            if first is not None:
+                raise yaml.constructor.ConstructorError(
+                    f"while constructing a mapping (started at line {node.start_mark.line + 1})", node.start_mark,
+                    f"duplicate key {key!r} (first given at line {first.line + 1})", key_node.start_mark)
+            seen[key] = key_node.start_mark
+        return yaml.SafeLoader.construct_mapping(loader, node, deep=deep)
+
+    StrictLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, construct_mapping)
+    return StrictLoader
+
+
+def load_yaml(text: str) -> Any:
+    """``yaml.safe_load`` that raises ``yaml.YAMLError`` on a duplicated mapping key, naming the
+    line of both copies, instead of silently keeping the last one."""
+    import yaml
+
+    return yaml.load(text, Loader=_strict_loader())  # noqa: S506 (a SafeLoader subclass)
+
+
+def _no_duplicate_pairs(pairs: list) -> dict:
+    out = {}
+    for key, value in pairs:
+        if key in out:
+            raise ValueError(f"duplicate key {key!r}")
+        out[key] = value
+    return out
+
+
+def loads_json_strict(text: str) -> Any:
+    """``json.loads`` that raises ``ValueError`` on a duplicated object key."""
+    return json.loads(text, object_pairs_hook=_no_duplicate_pairs)
+
+
 def fsync_dir(path: str | os.PathLike) -> None:
     """Flush a folder's entries (a rename into it) to disk where the platform allows it."""
     try:

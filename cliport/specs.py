@@ -21,6 +21,7 @@ from typing import Any, Iterable, Mapping
 
 import yaml
 
+from cliport.io import load_yaml, loads_json_strict
 from cliport.registry import SpecError, _suggest
 
 PRESET_PACKAGE = "cliport.presets"
@@ -52,9 +53,11 @@ def _read_file(path: Path) -> dict:
     except OSError as err:
         raise SpecError(str(path), f"cannot read spec file: {err.strerror or err}") from None
     try:
-        data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
+        data = loads_json_strict(text) if path.suffix == ".json" else load_yaml(text)
     except json.JSONDecodeError as err:
         raise SpecError(str(path), f"not valid JSON at line {err.lineno}, column {err.colno}: {err.msg}") from None
+    except ValueError as err:  # a duplicated JSON key
+        raise SpecError(str(path), f"not valid JSON: {err}") from None
     except yaml.YAMLError as err:
         raise SpecError(str(path), f"not valid YAML{_yaml_problem(err)}") from None
     if not isinstance(data, dict):
@@ -77,7 +80,7 @@ def _locate(source: str, relative_to: Path | None) -> tuple[dict, Path | None, s
     if source not in presets:
         raise SpecError(source, f"unknown preset{_suggest(source, presets)}")
     text = resources.files(PRESET_PACKAGE).joinpath(f"{source}.yaml").read_text()
-    data = yaml.safe_load(text)
+    data = load_yaml(text)
     if not isinstance(data, dict):
         raise SpecError(f"preset {source}", "a spec file must contain a mapping at its top level")
     return data, None, f"preset {source}"

@@ -243,3 +243,32 @@ def test_a_parent_may_not_override_an_option_the_spec_sets():
     with pytest.raises(SpecError, match=r"^head\.width: the spec sets width=8, but the parent of 'linear' "
                                         r"builds it with width=16"):
         PARTS.build({"type": "linear", "width": 8}, "head", channels=2, width=16)
+
+
+def test_a_key_given_twice_is_an_error_naming_both_lines(tmp_path):
+    import cliport
+
+    spec = tmp_path / "dup.yaml"
+    spec.write_text("extends: transporter\nplace:\n  crop_size: 64\n  crop_size: 48\n")
+    with pytest.raises(SpecError, match=r"dup.yaml: not valid YAML at line 4, column 3: duplicate key 'crop_size' "
+                                        r"\(first given at line 3\)"):
+        cliport.load_spec(str(spec))
+    as_json = tmp_path / "dup.json"
+    as_json.write_text('{"extends": "transporter", "pick": {"n_rotations": 1, "n_rotations": 2}}')
+    with pytest.raises(SpecError, match="dup.json: not valid JSON: duplicate key 'n_rotations'"):
+        cliport.load_spec(str(as_json))
+    # The same key in two different mappings is fine.
+    ok = tmp_path / "ok.yaml"
+    ok.write_text("extends: transporter\npick: {n_rotations: 1}\nplace: {n_rotations: 36}\n")
+    assert cliport.load_spec(str(ok))["place"]["n_rotations"] == 36
+
+
+def test_a_table_file_with_a_key_given_twice_names_the_line(tmp_path):
+    from cliport import ablate
+
+    table = tmp_path / "t.yaml"
+    table.write_text("rows: [{preset: transporter}]\ntasks: [block-insertion]\ndemos: [1]\n"
+                     "train: {steps: 2}\ndemos: [2]\n")
+    with pytest.raises(ablate.TableError, match=r"t.yaml: not valid YAML at line 5, column 1: duplicate key 'demos' "
+                                                r"\(first given at line 3\)"):
+        ablate.load_table(table)
