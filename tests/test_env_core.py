@@ -276,6 +276,25 @@ def test_bad_actions(bowl_env):
     assert "outside the workspace" in info["failure"] and info["failure"].startswith("pick x")
     assert info["steps"] == 1
     assert bowl_env.sim_steps - before < 50  # no motion was attempted
+    # The bound is printed as given, not rounded onto the bound itself.
+    bowl_env.reset(seed=0)
+    *_, info = bowl_env.step({"pick": [0.7500123, 0.0, 0.0, 0.0], "place": [0.5, 0.0, 0.0, 0.0]})
+    assert "x = 0.750012 is outside the workspace [0.25, 0.75]" in info["failure"]
+
+
+def test_a_policys_action_steps_the_env_as_it_is(bowl_env):
+    """env.step(policy.act(obs, goal)): the Action goes in without .env_action()."""
+    import cliport
+    from helpers import TINY_TRANSPORTER
+
+    obs, info = bowl_env.reset(seed=0)
+    policy = cliport.create_policy("transporter", TINY_TRANSPORTER)
+    action = policy.act(obs, info["lang_goal"])
+    assert not isinstance(action, dict)
+    after, reward, terminated, truncated, info = bowl_env.step(action)
+    assert info["steps"] == 1 and set(after) == set(obs) and "failure" not in info
+    with pytest.raises(ValueError, match=r"or a policy's Action\), got str"):
+        bowl_env.step("pick it")
 
 
 class SatisfiedPush(Task):

@@ -453,8 +453,13 @@ class CliportEnv(gym.Env):
         return obs, self._info(settled=settled)
 
     def _parse_action(self, action) -> tuple:
+        # A policy's Action (cliport.policy.Action) carries its own conversion to the action dict,
+        # so env.step(policy.act(obs, goal)) works as written.
+        if not isinstance(action, dict) and callable(getattr(action, "env_action", None)):
+            action = action.env_action()
         if not isinstance(action, dict):
-            raise ValueError(f"action must be a dict with keys 'pick' and 'place', got {type(action).__name__}")
+            raise ValueError(f"action must be a dict with keys 'pick' and 'place' (or a policy's Action), "
+                             f"got {type(action).__name__}")
         missing = {"pick", "place"} - set(action)
         extra = set(action) - {"pick", "place"}
         if missing or extra:
@@ -477,7 +482,7 @@ class CliportEnv(gym.Env):
         for axis, name in enumerate("xyz"):
             lo, hi = BOUNDS[axis]
             if not (lo - tol <= value[axis] <= hi + tol):
-                return f"{name} = {value[axis]:.4f} is outside the workspace [{lo}, {hi}]"
+                return f"{name} = {value[axis]:.6g} is outside the workspace [{lo}, {hi}]"
         return None
 
     def step(self, action):
