@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from cliport.io import atomic_write_json, atomic_write_text, read_json
-from cliport.saving import SPEC_FILE, WEIGHTS_FILE, save
+from cliport.saving import SPEC_FILE, WEIGHTS_FILE, resolve_policy_folder, save
 
 __all__ = ["save_pretrained", "from_pretrained", "push_to_hub", "model_card", "PRETRAINED_FILE", "CARD_FILE"]
 
@@ -129,7 +129,7 @@ def save_pretrained(policy, directory: str | os.PathLike, *, preset: str | None 
     directory = Path(directory)
     run_dir = step = None
     if isinstance(policy, (str, os.PathLike)):
-        src = _resolve_folder(Path(policy))
+        src = resolve_policy_folder(Path(policy))
         run_dir = _run_dir_of(src)
         step = _step_of(src)
         directory.mkdir(parents=True, exist_ok=True)
@@ -179,17 +179,6 @@ def _step_of(folder: Path) -> int | None:
     return int(name[5:]) if name.startswith("step-") and name[5:].isdigit() else None
 
 
-def _resolve_folder(path: Path) -> Path:
-    """A folder with spec.json: the folder itself, or a run folder's ``last`` checkpoint."""
-    if (path / SPEC_FILE).is_file():
-        return path
-    if (path / "checkpoints").is_dir():
-        from cliport import checkpoint as ckpt
-
-        return ckpt.resolve(path, "last")[0][1]
-    raise FileNotFoundError(f"{path}: neither a saved policy ({SPEC_FILE}) nor a run folder (checkpoints/)")
-
-
 def _overrides_for(folder: Path) -> list[str]:
     if not (folder / PRETRAINED_FILE).is_file():
         return []
@@ -211,7 +200,7 @@ def from_pretrained(name_or_path: str | os.PathLike, *, device: str = "cpu", rev
 
     path = Path(name_or_path)
     if path.exists():
-        folder = _resolve_folder(path)
+        folder = resolve_policy_folder(path)
     else:
         from huggingface_hub import snapshot_download
 

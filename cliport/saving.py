@@ -86,14 +86,49 @@ def load_state(path: str | os.PathLike, device: "str | torch.device" = "cpu") ->
         raise ValueError(f"{path}: not a readable safetensors file ({err})") from None
 
 
+def _looks_like_repo_id(name: str) -> bool:
+    """``owner/name`` with the Hub's characters, and nothing that reads as a local path."""
+    import re
+
+    return re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*/[A-Za-z0-9][A-Za-z0-9_.-]*", name) is not None \
+        and not name.endswith((".json", ".safetensors", ".ckpt")) and not Path(name.split("/")[0]).is_dir()
+
+
+def resolve_policy_folder(path: str | os.PathLike) -> Path:
+    """The folder holding ``spec.json`` that ``path`` names: a saved policy or checkpoint folder
+    itself, a run folder (``cliport train`` or ``convert``: its newest checkpoint), or a run's
+    ``checkpoints/last`` file (the checkpoint it names)."""
+    from cliport import checkpoint as ckpt
+
+    path = Path(path)
+    if path.is_file() and path.name == "last" and path.parent.name == "checkpoints":
+        return ckpt.resolve(path.parent.parent, "last")[0][1]
+    if path.is_dir() and (path / SPEC_FILE).is_file():
+        return path
+    if path.is_dir() and (path / "checkpoints").is_dir():
+        return ckpt.resolve(path, "last")[0][1]
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such folder (expected a saved policy, a checkpoint or a run folder)")
+    raise FileNotFoundError(f"{path}: neither a saved policy or checkpoint ({SPEC_FILE}), a run folder "
+                            f"(checkpoints/) nor a run's checkpoints/last file")
+
+
 def load(directory: str | os.PathLike, device: "str | torch.device" = "cpu", overrides=None) -> "torch.nn.Module":
     """Rebuild a policy from the spec saved beside its weights and load the weights.
+
+    ``directory`` may be a saved policy or checkpoint folder, a run folder (its newest
+    checkpoint) or a run's ``checkpoints/last`` file; a name that is no local path but looks like
+    a Hub repo id (``owner/name``) goes to :func:`cliport.hub.from_pretrained`.
 
     ``overrides`` (dotted ``key=value`` strings) may change how pretrained encoders are found
     (for example a local weights path), never the trained architecture. The weights file is
     checked against the size and SHA-256 recorded when it was saved before it is read.
     """
-    directory = Path(directory)
+    if not Path(directory).exists() and _looks_like_repo_id(str(directory)):
+        from cliport.hub import from_pretrained
+
+        return from_pretrained(str(directory), device=str(device), overrides=overrides)
+    directory = resolve_policy_folder(directory)
     meta = read_json(directory / SPEC_FILE)
     if not isinstance(meta, dict) or "spec" not in meta:
         raise ValueError(f"{directory / SPEC_FILE}: missing the 'spec' field")

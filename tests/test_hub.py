@@ -129,3 +129,30 @@ def test_local_encoder_files_travel_with_the_folder(tmp_path):
     _same_weights(policy, loaded)
     texts = ["put the red block in a green bowl"]
     assert torch.equal(policy.pick.fcn.net.text.encode(texts).sentence, loaded.pick.fcn.net.text.encode(texts).sentence)
+
+
+def test_cliport_load_takes_what_train_and_convert_write(tmp_path, policy, monkeypatch):
+    """A checkpoint folder, a run folder (its newest checkpoint), the run's `last` file, a Hub id."""
+    from cliport import checkpoint as ckpt
+    from cliport import saving
+
+    run = tmp_path / "run"
+    older, newer = run / "checkpoints" / ckpt.step_dirname(10), run / "checkpoints" / ckpt.step_dirname(20)
+    torch.manual_seed(1)
+    cliport.save(cliport.create_policy("transporter"), older)
+    cliport.save(policy, newer)
+    (run / "checkpoints" / "last").write_text(newer.name + "\n")
+    for given in (newer, run, run / "checkpoints" / "last", str(run)):
+        _same_weights(policy, cliport.load(given))
+    seen = []
+    monkeypatch.setattr(hub, "from_pretrained", lambda name, **kw: seen.append((name, kw)) or "from the hub")
+    assert cliport.load("someone/cliport-transporter") == "from the hub" and seen[0][0] == "someone/cliport-transporter"
+    with pytest.raises(FileNotFoundError, match="nope: no such folder"):
+        saving.load(tmp_path / "runs" / "nope")
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "runs").mkdir()
+    with pytest.raises(FileNotFoundError, match="runs/nope: no such folder"):  # a local path, not a Hub id
+        saving.load("runs/nope")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match=r"empty: neither a saved policy or checkpoint \(spec.json\)"):
+        cliport.load(tmp_path / "empty")
