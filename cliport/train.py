@@ -112,10 +112,14 @@ def _allreduce_mean(values: torch.Tensor, world: int) -> torch.Tensor:
 
 def open_training_data(task: str, n_demos: int, data_dir: str | os.PathLike, seed: int, goal: str):
     """The training sampler of ``cliport.data`` for ``task`` (a task or a multi-task group),
-    with the goal kind the policy is conditioned on (``language``, ``image`` or ``none``)."""
+    with the goal kind the policy is conditioned on (``language``, ``image`` or ``none``), after
+    every episode it will draw from has been read in full (an ``EpisodeError`` names each damaged one)."""
     from cliport import data
 
-    return data.TrainSampler(task, n_demos=n_demos, root=data_dir, seed=seed, goal=goal)
+    sampler = data.TrainSampler(task, n_demos=n_demos, root=data_dir, seed=seed, goal=goal)
+    # Damaged episodes stop training before step 0, not hours in when one is first drawn.
+    sampler.check_episodes()
+    return sampler
 
 
 def check_task(task: str, data_dir: str | os.PathLike) -> None:

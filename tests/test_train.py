@@ -273,6 +273,35 @@ def test_cli_errors_are_one_line_and_write_nothing(tmp_path, capsys, monkeypatch
     assert not run.exists()
 
 
+def test_damaged_episodes_stop_training_before_step_0_naming_the_files(tmp_path, data_root, capsys):
+    import shutil
+
+    root = tmp_path / "data"
+    shutil.copytree(data_root / f"{TASK}-train", root / f"{TASK}-train")
+    episodes = sorted((root / f"{TASK}-train" / "episodes").glob("*.npz"))
+    base = ["--preset", "transporter", "--task", TASK, "--steps", "1", "--data", str(root), "--no-progress",
+            "--set", "place.n_rotations=4"]
+    run = tmp_path / "run"
+    # Truncated (the size no longer matches the manifest): refused, naming the file.
+    original = episodes[1].read_bytes()
+    episodes[1].write_bytes(original[:len(original) // 2])
+    assert tr.main(base + ["--demos", "2", "--out", str(run)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and episodes[1].name in err[0] and "truncated or replaced" in err[0], err
+    assert "cliport data verify" in err[0] and not run.exists()
+    # The same size but damaged inside: the full read before step 0 finds it.
+    damaged = bytearray(original)
+    middle = len(damaged) // 2
+    damaged[middle:middle + 64] = bytes(64)
+    episodes[1].write_bytes(bytes(damaged))
+    assert tr.main(base + ["--demos", "2", "--out", str(run)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and episodes[1].name in err[0] and not run.exists(), err
+    # An episode the run does not use does not stop it.
+    assert tr.main(base + ["--demos", "1", "--out", str(run)]) == 0
+    assert (run / "checkpoints" / "last").is_file()
+
+
 @pytest.mark.slow
 def test_too_few_demos_and_too_little_memory_leave_no_run_folder(tmp_path, data_root, capsys, monkeypatch):
     base = ["--preset", "transporter", "--task", TASK, "--steps", "1", "--data", str(data_root),

@@ -118,6 +118,12 @@ def collate_batch(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def _damaged(problems: list[str]) -> str:
+    shown = problems[:10] + ([f"... and {len(problems) - 10} more"] if len(problems) > 10 else [])
+    return (f"{len(problems)} of the episodes to be used are damaged: " + "; ".join(shown)
+            + ". Regenerate them (`cliport demos`; `cliport data verify FOLDER` lists every problem)")
+
+
 class DemoDataset(Dataset):
     """Samples of one task's demonstration folder (``<root>/<task>-<split>``).
 
@@ -175,6 +181,7 @@ class DemoDataset(Dataset):
                 raise EpisodeError(self.folder / e["file"], "episode has no action step")
         self.episodes = episodes
         self.paths = [self.folder / e["file"] for e in episodes]
+        self._check_sizes()
         self.seeds = [int(e["seed"]) for e in episodes]
         self.n_actions = np.array([int(e["n_steps"]) - 1 for e in episodes], dtype=np.int64)
         self._offsets = np.concatenate([[0], np.cumsum(self.n_actions)])
@@ -227,6 +234,36 @@ class DemoDataset(Dataset):
         if self.with_meta:
             s.update(task=self.task, seed=self.seeds[e], step=t)
         return s
+
+    def _check_sizes(self) -> None:
+        """Every chosen episode file exists and has the size its manifest records (cheap)."""
+        problems = []
+        for path, e in zip(self.paths, self.episodes):
+            try:
+                size = path.stat().st_size
+            except OSError as err:
+                problems.append(f"{path}: {err.strerror or err}")
+                continue
+            if "bytes" in e and size != int(e["bytes"]):
+                problems.append(f"{path}: {size} bytes, its manifest records {int(e['bytes'])} (truncated or replaced)")
+        if problems:
+            raise EpisodeError(self.folder / "manifest.json", _damaged(problems))
+
+    def check_episodes(self) -> None:
+        """Read every chosen episode in full (what ``cliport data verify`` does for them); raise
+        one :class:`EpisodeError` naming every damaged file. Training calls it before step 0."""
+        problems = []
+        for path, e in zip(self.paths, self.episodes):
+            try:
+                ep = read_episode(path)
+            except EpisodeError as err:
+                problems.append(str(err))
+                continue
+            if ep.seed != int(e["seed"]) or ep.n_steps != int(e["n_steps"]):
+                problems.append(f"{path}: seed {ep.seed} with {ep.n_steps} steps, its manifest records seed "
+                                f"{e['seed']} with {e['n_steps']}")
+        if problems:
+            raise EpisodeError(self.folder / "manifest.json", _damaged(problems))
 
     def __len__(self) -> int:
         return self.length

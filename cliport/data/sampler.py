@@ -77,6 +77,11 @@ class TrainSampler:
             self.dataset = DemoDataset(dataset_dir(root, task, split), n_demos=n_demos, subset_seed=subset_seed,
                                        goal=goal, augment=augment, seed=seed, cache_bytes=cache_bytes)
 
+    def check_episodes(self) -> None:
+        """Read every episode training will draw from, in full; raise naming each damaged file."""
+        for dataset in getattr(self.dataset, "datasets", [self.dataset]):
+            dataset.check_episodes()
+
     def step_batch(self, step: int, indices: Sequence[int]) -> dict[str, Any]:
         """Samples ``indices`` of training step ``step``, collated (``image`` [B, 6, 320, 160], ...)."""
         return collate_batch([self.dataset.item(step, j) for j in indices])
