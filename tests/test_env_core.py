@@ -549,3 +549,18 @@ def test_pushes_in_every_direction_never_spin_the_wrist():
             env.reset(seed=0)
     finally:
         env.close()
+
+
+def test_a_process_using_the_simulator_prints_nothing_of_its_own():
+    """No pybullet build banner on import, no "Destroy EGL OpenGL window." at exit."""
+    import subprocess
+    import sys
+
+    script = ("import cliport.envs as e\n"
+              "env = e.make('block-insertion', renderer='auto'); env.reset(seed=0)\n"
+              "other = e.make('block-insertion', renderer='auto'); other.reset(seed=1); other.close()\n"
+              "print('done')\n")
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout == "done\n" and "pybullet build time" not in out.stderr
+    assert "Destroy EGL" not in out.stdout + out.stderr

@@ -9,6 +9,10 @@ from __future__ import annotations
 import numpy as np
 
 from cliport import geometry
+from cliport.io import quiet_native_output
+
+with quiet_native_output():  # pybullet's C code prints its build date on import
+    import pybullet  # noqa: F401
 
 from . import assets
 from .environment import CliportEnv, pixel_action, pose_to_action

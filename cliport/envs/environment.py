@@ -8,6 +8,7 @@ push) given as world poses.
 """
 from __future__ import annotations
 
+import atexit
 import contextlib
 import importlib.util
 import math
@@ -40,6 +41,19 @@ RENDERERS = ("auto", "egl", "tiny")
 # and kept until the last EGL client of the process closes, and then they all disconnect.
 _EGL_OPEN: set[int] = set()
 _EGL_DEFERRED: list = []
+#: The clients of every environment that loaded the EGL plugin and is not yet closed (by env id).
+_EGL_CLIENTS: dict[int, Any] = {}
+
+
+@atexit.register
+def _close_egl_clients() -> None:
+    """Disconnect what is left of the EGL clients at exit, quietly: left to PyBullet's own
+    clean-up, every process ended by printing "Destroy EGL OpenGL window."."""
+    for client in _EGL_DEFERRED + list(_EGL_CLIENTS.values()):
+        _disconnect(client)
+    _EGL_DEFERRED.clear()
+    _EGL_CLIENTS.clear()
+    _EGL_OPEN.clear()
 
 
 @contextlib.contextmanager
@@ -196,6 +210,7 @@ class CliportEnv(gym.Env):
                             self.client.getCameraImage(1, 1, renderer=pybullet.ER_BULLET_HARDWARE_OPENGL)
             if plugin is not None and plugin >= 0:
                 _EGL_OPEN.add(id(self))
+                _EGL_CLIENTS[id(self)] = self.client
                 return "egl", pybullet.ER_BULLET_HARDWARE_OPENGL
             if choice == "egl":
                 raise RuntimeError("the EGL renderer plugin of the pybullet wheel could not be loaded")
@@ -552,6 +567,7 @@ class CliportEnv(gym.Env):
             _disconnect(self.client)
             return
         _EGL_OPEN.discard(id(self))
+        _EGL_CLIENTS.pop(id(self), None)
         if _EGL_OPEN:
             try:
                 self.client.resetSimulation()
