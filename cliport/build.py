@@ -9,7 +9,7 @@ import importlib
 from typing import Any, Mapping
 
 from cliport.registry import POLICIES, registries
-from cliport.specs import apply_overrides, load_spec
+from cliport.specs import apply_overrides, load_spec, naming_source
 
 _COMPONENT_MODULES = ("cliport.encoders", "cliport.fusion", "cliport.streams", "cliport.heads", "cliport.policy")
 
@@ -24,17 +24,19 @@ def validate(spec: Mapping[str, Any] | str) -> dict:
     """Validate a whole policy spec before any weight is allocated; returns it with defaults filled."""
     _register_builtins()
     if not isinstance(spec, Mapping):
-        spec = load_spec(spec)
+        with naming_source(spec):
+            return POLICIES.validate(dict(load_spec(spec)), "")
     return POLICIES.validate(dict(spec), "")
 
 
 def create_policy(spec: Mapping[str, Any] | str, overrides=None):
     """Build a policy from a preset name, a spec file or a spec mapping (validated first)."""
-    if not isinstance(spec, Mapping):
-        spec = load_spec(spec, overrides)
-    elif overrides:
-        spec = apply_overrides(dict(spec), overrides)
     _register_builtins()
+    if not isinstance(spec, Mapping):
+        with naming_source(spec):  # errors name the spec file and its extends chain
+            return POLICIES.build(dict(load_spec(spec, overrides)))
+    if overrides:
+        spec = apply_overrides(dict(spec), overrides)
     return POLICIES.build(dict(spec))  # build validates the whole tree once, before any weight exists
 
 

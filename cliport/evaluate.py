@@ -323,6 +323,8 @@ def evaluate(run_dir, task: str, split: str = "val", episodes: int = 100,
         raise ValueError(f"--episodes must be at least 1, got {episodes}")
     if checkpoint is None:
         checkpoint = "best" if split == "test" else "all"
+    if not run_dir.is_dir():
+        raise FileNotFoundError(f"--run {run_dir}: no such run folder")
     if data_dir is None:
         run_json = run_dir / "run.json"
         data_dir = ckpt.read_json(run_json).get("data_dir") if run_json.is_file() else None

@@ -13,6 +13,7 @@ CLIP options behind. Values are parsed as YAML (``48``, ``true``, ``null``, ``[1
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 from importlib import resources
@@ -74,7 +75,10 @@ def _locate(source: str, relative_to: Path | None) -> tuple[dict, Path | None, s
             return _read_file(local), local.parent, str(local)
     if candidate.suffix in (".yaml", ".yml", ".json") or candidate.is_file():
         if not candidate.is_file():
-            raise SpecError(source, "spec file not found")
+            looked = [(relative_to / candidate).resolve()] if relative_to is not None and not candidate.is_absolute() else []
+            looked.append(candidate.resolve())
+            raise SpecError(source, "spec file not found (looked for "
+                            + " and ".join(str(p) for p in dict.fromkeys(looked)) + ")")
         return _read_file(candidate), candidate.parent, str(candidate)
     presets = list_presets()
     if source not in presets:
@@ -109,7 +113,10 @@ def _resolve_extends(data: dict, folder: Path | None, label: str, seen: tuple[st
         return {k: v for k, v in data.items() if k != "extends"}
     if not isinstance(parent, str):
         raise SpecError(f"{label}: extends", f"expected a preset name or a file path, got {parent!r}")
-    base_data, base_folder, base_label = _locate(parent, folder)
+    try:
+        base_data, base_folder, base_label = _locate(parent, folder)
+    except SpecError as err:
+        raise SpecError(f"{label}: extends", f"{parent!r}: {err.message}" if err.path == parent else str(err)) from None
     if base_label in seen:
         raise SpecError(f"{label}: extends", f"circular extends: {' -> '.join(seen + (base_label,))}")
     base = _resolve_extends(base_data, base_folder, base_label, seen + (base_label,))
@@ -155,6 +162,38 @@ def apply_overrides(spec: dict, overrides: Iterable[str] | Mapping[str, Any] | N
             diff = {part: diff}
         spec = merge(spec, diff)
     return spec
+
+
+def source_chain(source: str | Path | Mapping) -> str | None:
+    """Where a spec comes from, for error messages: ``a.yaml (extends b.yaml -> preset cliport)``;
+    None for a mapping or a preset that extends nothing. Never raises."""
+    if isinstance(source, Mapping):
+        return None
+    labels = []
+    try:
+        data, folder, label = _locate(str(source), None)
+        labels.append(label)
+        while isinstance(data, dict) and isinstance(data.get("extends"), str) and len(labels) < 20:
+            data, folder, label = _locate(data["extends"], folder)
+            labels.append(label)
+    except (SpecError, OSError):
+        pass
+    if not labels or labels[0].startswith("preset "):  # a preset's own errors name the option alone
+        return None
+    return labels[0] + (f" (extends {' -> '.join(labels[1:])})" if len(labels) > 1 else "")
+
+
+@contextlib.contextmanager
+def naming_source(source: str | Path | Mapping):
+    """Re-raise a :class:`SpecError` from inside the block with the spec file (and its
+    ``extends`` chain) it came from."""
+    try:
+        yield
+    except SpecError as err:
+        chain = source_chain(source)
+        if chain is None or chain.split(" ")[0] in str(err):
+            raise
+        raise SpecError(err.path, f"{err.message} [in {chain}]") from None
 
 
 def load_spec(source: str | Path | Mapping, overrides: Iterable[str] | Mapping[str, Any] | None = None) -> dict:

@@ -388,7 +388,10 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
         raise ValueError(f"keep_optimizer: expected 'last' or 'all', got {keep_optimizer!r}")
 
     # Bad input fails here, before any weight exists and before the run folder is written.
-    goal_kind = cliport.validate(spec).get("goal", "language")
+    from cliport.specs import naming_source
+
+    with naming_source(preset):
+        goal_kind = cliport.validate(spec).get("goal", "language")
     latest = ckpt.latest_for_resume(run_dir)
     if sampler is None and (latest is None or latest[0] < steps):
         check_task(task, data_dir)

@@ -291,6 +291,19 @@ def test_rn50_bert_is_refused_with_the_reason():
         detect_preset(keys)
 
 
+def test_an_unknown_agent_names_the_file_and_suggests_preset(tmp_path, foreign_classes):
+    from cliport.convert.checkpoint import convert_checkpoint
+
+    path = tmp_path / "mystery.ckpt"
+    torch.save(lightning_top_level({"some.other.weight": torch.zeros(2)}, foreign_classes, agent="my_agent"), path)
+    _forget()
+    with pytest.raises(ConversionError) as err:
+        convert_checkpoint(path, tmp_path / "out")
+    text = str(err.value)
+    assert str(path) in text and "agent 'my_agent'" in text and "--preset" in text and "cliport" in text
+    assert not (tmp_path / "out").exists()
+
+
 def test_agent_name_from_omegaconf_hyper_parameters(tmp_path, foreign_classes):
     fc = foreign_classes
     path = tmp_path / "hp.ckpt"

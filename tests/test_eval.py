@@ -119,6 +119,9 @@ def test_eval_errors_name_the_problem(run, tmp_path, capsys):
                   "--checkpoint", "1", "--no-progress"])
     assert rc == 1
     assert "step-0000001/weights.safetensors" in capsys.readouterr().err
+    # A run folder that is not there is named as such (it said "no data_dir recorded").
+    rc = ev.main(["--run", str(tmp_path / "runs" / "nope"), "--task", TASK, "--no-progress"])
+    assert rc == 1 and "runs/nope: no such run folder" in capsys.readouterr().err
 
 
 @pytest.mark.slow

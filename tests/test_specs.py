@@ -272,3 +272,26 @@ def test_a_table_file_with_a_key_given_twice_names_the_line(tmp_path):
     with pytest.raises(ablate.TableError, match=r"t.yaml: not valid YAML at line 5, column 1: duplicate key 'demos' "
                                                 r"\(first given at line 3\)"):
         ablate.load_table(table)
+
+
+def test_errors_from_a_spec_file_name_the_file_and_its_extends_chain(tmp_path, monkeypatch):
+    import cliport
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "mid.yaml").write_text("extends: transporter\n")
+    (tmp_path / "top.yaml").write_text("extends: mid.yaml\nplace: {crop_size: -8}\n")
+    chain = r"\[in top.yaml \(extends mid.yaml -> preset transporter -> preset cliport\)\]"
+    for call in (cliport.validate, cliport.create_policy):
+        with pytest.raises(SpecError, match=r"place.crop_size: must be at least 16, got -8 " + chain):
+            call("top.yaml")
+    (tmp_path / "typo.yaml").write_text("extends: transportr\n")
+    with pytest.raises(SpecError, match=r"typo.yaml: extends: 'transportr': unknown preset; did you mean 'transporter'"):
+        cliport.validate("typo.yaml")
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "gone.yaml").write_text("extends: nothere.yaml\n")
+    with pytest.raises(SpecError, match=r"extends: 'nothere.yaml': spec file not found \(looked for "
+                                        + str(tmp_path / "sub" / "nothere.yaml")):
+        cliport.load_spec("sub/gone.yaml")
+    # A preset with a bad override names the override's path and no file.
+    with pytest.raises(SpecError, match=r"^place.crop_size: must be at least 16, got -8$"):
+        cliport.create_policy("transporter", ["place.crop_size=-8"])

@@ -243,8 +243,10 @@ def detect_preset(keys: list[str], hparams: Any = None) -> str:
         return "cliport" if has("attention.attn_stream_two.lang_proj1.") else "cliport_nolang"
     if has("attention.attn_stream_one.clip_rn50."):
         return "clip_only"
+    found = "no agent name in its hyper-parameters" if agent is None else f"its hyper-parameters name agent {agent!r}"
     raise ConversionError(
-        f"cannot tell which agent this is (agent {agent!r}); supported: {', '.join(sorted(AGENT_PRESETS))}")
+        f"cannot tell which agent this is ({found}, and its state_dict keys match no released layout); "
+        f"known agents: {', '.join(sorted(AGENT_PRESETS))}")
 
 
 # ----------------------------------------------------------------------------- conversion
@@ -376,7 +378,12 @@ def convert_checkpoint(path: str | os.PathLike, out: str | os.PathLike, *, prese
             raise ConversionError(f"{path}: top level is {type(obj).__name__}, expected a Lightning checkpoint dict")
         state = obj.get("state_dict")
         keys = list(state) if isinstance(state, dict) else []
-        preset = preset or detect_preset(keys, obj.get("hyper_parameters"))
+        if not preset:
+            try:
+                preset = detect_preset(keys, obj.get("hyper_parameters"))
+            except ConversionError as err:
+                raise ConversionError(f"{path}: {err}; name the agent with --preset "
+                                      f"({', '.join(sorted(LAYOUTS))})") from None
         if preset not in LAYOUTS:
             raise ConversionError(f"preset {preset!r} has no released layout; supported: {', '.join(LAYOUTS)}")
         layout = LAYOUTS[preset]
