@@ -8,8 +8,10 @@ The flags that mean the same in every command (:data:`FLAG_CONVENTIONS`):
   into it; the others read from it.
 * ``--out PATH``: the one thing a command creates that is not a data root: a run folder, an
   output folder or a file.
-* ``--demos N``: number of training demonstrations.
-* ``--episodes N``: number of episodes to generate or evaluate.
+* ``--demos N``: number of training demonstrations (``train``, ``quickstart``; ``ablate``: the
+  demo counts to run now).
+* ``--episodes N``: number of episodes to generate or evaluate (``demos``, ``eval``,
+  ``quickstart``).
 
 Only the standard library is imported here, so building a parser stays cheap.
 """
@@ -26,11 +28,11 @@ __all__ = ["CommandParser", "FLAG_CONVENTIONS", "command_parser", "add_subcomman
 
 #: The shared flags, as ``cliport --help`` lists them.
 FLAG_CONVENTIONS = """\
-flags that mean the same in every command:
+flags that mean the same in every command that takes them:
   --data ROOT    a data root, holding dataset folders <task>-<split>/ (demos writes into it, the others read it)
   --out PATH     what the command creates other than a data root: a run folder, an output folder or a file
-  --demos N      number of training demonstrations
-  --episodes N   number of episodes to generate or evaluate"""
+  --demos N      number of training demonstrations (train, quickstart; ablate: the demo counts to run now)
+  --episodes N   number of episodes to generate or evaluate (demos, eval, quickstart)"""
 
 
 class CommandParser(argparse.ArgumentParser):

@@ -97,3 +97,20 @@ def test_deprecation_and_output_helpers_refuse_misuse():
     p.deprecate("--old", "--a")
     args = p.parse_args(["--old", "5", "--", "--old"])  # after --, the old spelling is a word, not a flag
     assert (args.a, args.words) == ("5", ["--old"])
+
+
+def test_data_info_names_its_seed_fields(tmp_path, capsys):
+    """`data info` says which seeds it prints (it printed "seeds": [0, 6] for four episodes)."""
+    import json
+
+    from cliport.data import generate
+    from cliport.data.cli import data_main
+    from helpers import fake_env_factory
+
+    generate("fake-task", "train", 4, tmp_path, env_factory=fake_env_factory, progress=False)
+    folder = tmp_path / "fake-task-train"
+    assert data_main(["info", str(folder)]) == 0
+    info = json.loads(capsys.readouterr().out.strip().splitlines()[0])
+    assert "seeds" not in info and info["n_episodes"] == 4
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert (info["first_seed"], info["last_seed"]) == (manifest["seeds"][0], manifest["seeds"][-1])

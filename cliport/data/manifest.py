@@ -143,7 +143,8 @@ def dataset_info(folder: str | os.PathLike) -> dict:
         "n_failures": m.get("n_failures"),
         "bytes": nbytes,
         "bytes_per_step": nbytes / steps if steps else 0.0,
-        "seeds": [m["seeds"][0], m["seeds"][-1]] if m["seeds"] else [],
+        "first_seed": m["seeds"][0] if m["seeds"] else None,
+        "last_seed": m["seeds"][-1] if m["seeds"] else None,
         "renderer": m.get("renderer"),
         "generator": m.get("generator"),
     }
