@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import gzip
 import json
+import shutil
 import os
 import pickle
 import sys
@@ -304,6 +305,24 @@ def test_an_unknown_agent_names_the_file_and_suggests_preset(tmp_path, foreign_c
     assert not (tmp_path / "out").exists()
 
 
+def test_converting_into_a_training_run_is_refused_without_force(tmp_path):
+    from cliport.convert.checkpoint import convert_checkpoint, main
+
+    run = tmp_path / "runs" / "mine"
+    (run / "checkpoints" / "step-0000100").mkdir(parents=True)
+    (run / "checkpoints" / "last").write_text("step-0000100\n")
+    (run / "run.json").write_text(json.dumps({"preset": "transporter", "steps": 100}))
+    before = sorted(p.relative_to(run) for p in run.rglob("*"))
+    with pytest.raises(ConversionError, match=r"holds a run this converter did not write.*--force"):
+        convert_checkpoint(tmp_path / "released.ckpt", run)
+    assert main([str(tmp_path / "released.ckpt"), "--out", str(run)]) == 1
+    assert sorted(p.relative_to(run) for p in run.rglob("*")) == before
+    assert (run / "checkpoints" / "last").read_text() == "step-0000100\n"
+    with pytest.raises(ConversionError, match="is not a folder"):
+        (tmp_path / "a-file").write_text("x")
+        convert_checkpoint(tmp_path / "released.ckpt", tmp_path / "a-file")
+
+
 def test_agent_name_from_omegaconf_hyper_parameters(tmp_path, foreign_classes):
     fc = foreign_classes
     path = tmp_path / "hp.ckpt"
@@ -429,6 +448,17 @@ def test_full_clip_only_layout(tmp_path, foreign_classes, drift_fcn):
     with safe_open(str(folder / "weights.safetensors"), "pt") as f:
         assert any(".vision.visual." in k for k in f.keys()) == (drift_fcn is not None)
     _check_converted(src, folder, "clip_only", drift_fcn)
+    if drift_fcn is None:
+        # Converting again into the converter's own folder replaces its own checkpoint ...
+        assert convert_checkpoint(src, tmp_path / "run", precision="fp32") == folder
+        # ... but a training run's checkpoint of the same step is never deleted, even with force.
+        train = tmp_path / "train-run"
+        shutil.copytree(tmp_path / "run" / "checkpoints", train / "checkpoints")
+        (train / "run.json").write_text(json.dumps({"preset": "clip_only", "steps": 1000}))
+        with pytest.raises(ConversionError, match="a checkpoint this converter did not write is in the way"):
+            convert_checkpoint(src, train, precision="fp32", force=True)
+        assert (train / "checkpoints" / folder.name / "weights.safetensors").is_file()
+        assert json.loads((train / "run.json").read_text()) == {"preset": "clip_only", "steps": 1000}
 
 
 @pytest.mark.slow

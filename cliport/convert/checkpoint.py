@@ -359,8 +359,11 @@ def _write_manifest(folder: Path, step: int) -> None:
 
 def convert_checkpoint(path: str | os.PathLike, out: str | os.PathLike, *, preset: str | None = None,
                        precision: str = "fp16", data_dir: str | None = None, step: int | None = None,
-                       allow_unknown: bool = False) -> Path:
+                       allow_unknown: bool = False, force: bool = False) -> Path:
     """Convert a released ``.ckpt`` into a run folder ``out`` (see the module docstring).
+
+    An ``out`` holding anything the converter did not write (a training run) is refused unless
+    ``force``; even then no checkpoint the converter did not write is deleted.
 
     ``precision``: CLIP's precision in the converted spec (``fp16`` is the original's numerics;
     ``fp32`` is faster on most CPUs). ``allow_unknown``: report state_dict keys outside the
@@ -372,6 +375,7 @@ def convert_checkpoint(path: str | os.PathLike, out: str | os.PathLike, *, prese
     from safetensors.torch import save_file
 
     path, out = Path(path), Path(out)
+    ours = _check_output_folder(out, force)
     with TorchCheckpoint(path) as ckpt:
         obj = ckpt.obj
         if not isinstance(obj, dict):
@@ -449,6 +453,9 @@ def convert_checkpoint(path: str | os.PathLike, out: str | os.PathLike, *, prese
             atomic_write_json(tmp / "spec.json", spec_meta)
             _write_manifest(tmp, step)
             if final.exists():
+                if final.name not in ours:  # never delete a checkpoint the converter did not write
+                    raise ConversionError(f"{final}: a checkpoint this converter did not write is in the way; "
+                                          f"give another --step or another --out")
                 shutil.rmtree(final)
             os.replace(tmp, final)
         except BaseException:
@@ -472,6 +479,35 @@ def convert_checkpoint(path: str | os.PathLike, out: str | os.PathLike, *, prese
     return final
 
 
+def _check_output_folder(out: Path, force: bool) -> set[str]:
+    """Refuse an ``--out`` that holds something the converter did not write (a training run, say)
+    unless ``force``; returns the checkpoint names it wrote there before (those it may replace)."""
+    if not out.exists():
+        return set()
+    if not out.is_dir():
+        raise ConversionError(f"--out {out}: exists and is not a folder")
+    conversion = out / "conversion.json"
+    ours = set()
+    if conversion.is_file():
+        try:
+            ours = {str(json.loads(conversion.read_text()).get("checkpoint"))}
+        except (json.JSONDecodeError, AttributeError):
+            ours = set()
+    run_json = out / "run.json"
+    converted = False
+    if run_json.is_file():
+        try:
+            converted = "converted_from" in json.loads(run_json.read_text())
+        except (json.JSONDecodeError, TypeError):
+            converted = False
+    foreign = any(out.iterdir()) and not (converted and ours)
+    if foreign and not force:
+        raise ConversionError(f"--out {out}: holds a run this converter did not write (its run.json, checkpoints); "
+                              f"choose an empty or new folder, or pass --force to add the converted checkpoint to it "
+                              f"(no checkpoint it did not write is ever deleted)")
+    return ours
+
+
 # ----------------------------------------------------------------------------- CLI
 
 
@@ -489,6 +525,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_data_root(p, "recorded in run.json, where cliport eval finds the scenes", default=None)
     p.add_argument("--step", type=int, default=None, help="step number of the checkpoint folder (default: global_step)")
     p.add_argument("--allow-unknown", action="store_true", help="report keys outside the layout instead of failing")
+    p.add_argument("--force", action="store_true",
+                   help="write into an --out that holds a run the converter did not write (never deleting its "
+                        "checkpoints)")
     return p
 
 
@@ -496,7 +535,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         folder = convert_checkpoint(args.path, args.out, preset=args.preset, precision=args.precision,
-                                    data_dir=args.data, step=args.step, allow_unknown=args.allow_unknown)
+                                    data_dir=args.data, step=args.step, allow_unknown=args.allow_unknown,
+                                    force=args.force)
     except (ConversionError, DamagedFileError, UnsafePickleError, FileNotFoundError) as err:
         print(f"cliport convert: {err}", file=sys.stderr)
         return 1
