@@ -257,12 +257,31 @@ def test_a_pickle_that_calls_code_is_refused_and_nothing_runs(source, tmp_path, 
         convert_original_dataset(src, out)
     assert str(evil) in str(err.value) and "system" in str(err.value) and "refused" in str(err.value)
     assert not marker.exists()
-    # the other episode was converted; the folder says it is incomplete
-    manifest = json.loads((out / f"{TASK}-train" / "manifest.json").read_text())
+    # The other episode was converted and is kept for a rerun, in a staging folder: nothing is
+    # written under the dataset's own name until every episode is converted.
+    from cliport.convert.dataset import staging_dir
+
+    final = out / f"{TASK}-train"
+    staged = staging_dir(final)
+    assert f"1 of 2 were, and are kept in {staged}" in str(err.value) and not final.exists()
+    manifest = json.loads((staged / "manifest.json").read_text())
     assert manifest["seeds"] == [0] and not manifest["complete"]
     assert main([str(src), "--out", str(out), "--no-progress"]) == 1
     assert str(evil) in capsys.readouterr().err
-    assert not marker.exists()
+    assert not marker.exists() and not final.exists()
+    # verify and demos agree on what to do with it: rerun the conversion.
+    from cliport.data import generate
+    from cliport.data.demos import GenerationError
+    from cliport.data.manifest import verify_dataset
+
+    assert any("rerun `cliport convert original-dataset`" in p for p in verify_dataset(staged).problems)
+    # With the bad episode fixed, the same command finishes the staged folder and moves it into place.
+    replace(evil, pickle.dumps(episode_data(4)["info"]))
+    (report,) = convert_original_dataset(src, out)
+    assert report.n_skipped == 1 and report.n_converted == 1 and report.path == final
+    assert final.is_dir() and not staged.exists() and json.loads((final / "manifest.json").read_text())["complete"]
+    with pytest.raises(GenerationError, match="rerun `cliport convert original-dataset`"):
+        generate(TASK, "train", 3, out, progress=False)
 
 
 def test_a_truncated_pickle_names_itself(source, tmp_path):

@@ -428,16 +428,26 @@ def _worker_init(parent_pid: int | None) -> None:
 # ----------------------------------------------------------------------------- one output folder
 
 
-class _Output:
-    """An output dataset folder, locked while it is written."""
+def staging_dir(final: Path) -> Path:
+    """Where a conversion into ``final`` is written until it is complete (a rerun resumes there)."""
+    return final.parent / f".{final.name}.converting"
 
-    def __init__(self, source: Path, path: Path, task: str, split: str, episodes: list[OriginalEpisode], options: dict):
+
+class _Output:
+    """An output dataset folder, locked while it is written. A new folder is written under
+    :func:`staging_dir` and renamed into place only when every episode was converted, so a
+    failed or interrupted conversion never leaves a partial dataset under the final name; an
+    existing converted folder (complete or from an older version) is written in place."""
+
+    def __init__(self, source: Path, final: Path, task: str, split: str, episodes: list[OriginalEpisode], options: dict):
+        self.final = final
+        path = final if (final / MANIFEST).exists() else staging_dir(final)
         self.source, self.path, self.task, self.split = source, path, task, split
         self.episodes, self.options = episodes, options
         self.records: dict[int, dict] = {}
         self.report = DatasetReport(source=source, path=path, task=task, split=split, n_episodes=len(episodes))
-        if path.resolve() == source.resolve():
-            raise ConversionError(f"{path}: the output folder is the source folder; pass another --data root")
+        if final.resolve() == source.resolve():
+            raise ConversionError(f"{final}: the output folder is the source folder; pass another --data root")
         (path / "episodes").mkdir(parents=True, exist_ok=True)
         self._lock = lock_folder(self.path, ConversionError,
                                  "another conversion or demo generation is writing to this folder")
@@ -548,6 +558,12 @@ class _Output:
     def close(self) -> None:
         self._lock.close()
 
+    def publish(self) -> None:
+        """Move a complete staged conversion to its final name (after :meth:`close`)."""
+        if self.path != self.final and self.report.complete:
+            os.replace(self.path, self.final)
+            self.path = self.report.path = self.final
+
 
 # ----------------------------------------------------------------------------- driver
 
@@ -611,12 +627,19 @@ def convert_original_dataset(src: str | os.PathLike, out: str | os.PathLike, *, 
     finally:
         for o in outputs:
             o.close()
+    for o in outputs:
+        o.publish()
     reports = [o.report for o in outputs]
     errors = [e for r in reports for e in r.errors]
     if errors:
         shown = "\n  ".join(errors[:10]) + (f"\n  ... and {len(errors) - 10} more" if len(errors) > 10 else "")
-        raise ConversionError(f"{len(errors)} episode(s) could not be converted (the others were; fix or remove "
-                              f"these and run the same command again):\n  {shown}")
+        kept = [o for o in outputs if not o.report.complete]
+        done = sum(len(o.records) for o in kept)
+        where = ", ".join(str(o.path) for o in kept)
+        raise ConversionError(
+            f"{len(errors)} episode(s) could not be converted; {done} of {sum(len(o.episodes) for o in kept)} were, "
+            f"and are kept in {where} (no dataset is written under the final name until all are). Fix or remove "
+            f"the failed ones and run the same `cliport convert original-dataset` command again:\n  {shown}")
     return reports
 
 

@@ -567,6 +567,10 @@ def _check_manifest(folder: _Folder, cameras: bool, env_options: dict, n: int) -
             f"{path}: the folder already holds a complete dataset of {old['n_requested']} episodes; asked for {n}. "
             "Use the first n episodes when training (n_demos) instead of regenerating."
         )
+    if isinstance(old.get("converted_from"), dict):
+        raise GenerationError(f"{path}: this folder holds a dataset converted from the original code; `cliport demos` "
+                              f"does not write into it: rerun `cliport convert original-dataset` to finish or repair it, "
+                              f"or use another --data root")
     gen = old.get("generator", {}).get("version")
     if gen is not None and gen != GENERATOR_VERSION:
         raise GenerationError(f"{path}: field 'generator.version' is {gen}, this code writes {GENERATOR_VERSION}; use another --data root")

@@ -82,7 +82,10 @@ def verify_dataset(folder: str | os.PathLike) -> VerifyResult:
     if m.get("complete") and len(m["episodes"]) != m.get("n_requested"):
         problems.append(f"{mpath}: complete but holds {len(m['episodes'])} of {m.get('n_requested')} episodes")
     if not m.get("complete"):
-        problems.append(f"{mpath}: generation is not complete ({len(m['episodes'])} of {m.get('n_requested')} episodes); rerun `cliport demos` to finish it")
+        again = ("rerun `cliport convert original-dataset` to finish it" if isinstance(m.get("converted_from"), dict)
+                 else "rerun `cliport demos` to finish it")
+        problems.append(f"{mpath}: generation is not complete ({len(m['episodes'])} of {m.get('n_requested')} "
+                        f"episodes); {again}")
     ep_dir = folder / "episodes"
     on_disk = sorted(p for p in ep_dir.iterdir()) if ep_dir.is_dir() else []
     for p in on_disk:
