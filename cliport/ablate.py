@@ -32,7 +32,8 @@ table: per cell ours with its 95 % interval over the episodes pooled across seed
 (:mod:`cliport.intervals`), the paper's score and the difference, under a header naming the
 scale, recipe, episodes and machine), ``cells.csv`` (the same columns), ``table.csv`` (methods as
 rows, task x demos as columns, ours and the paper's), ``average.png`` (mean score vs demos per
-method, the paper's points as hollow markers) and ``cells.json`` (everything, per seed).
+method, the paper's points as hollow markers), ``curves.png`` (each cell's validation curve) and
+``cells.json`` (everything, per seed).
 """
 from __future__ import annotations
 
@@ -831,6 +832,46 @@ def average_plot(table: Table, cells: list[dict], path: Path, key: str | None = 
     ckpt.atomic_write_bytes(path, buf.getvalue())
 
 
+def curves_plot(table: Table, cells: list[dict], path: Path) -> bool:
+    """Each finished cell's validation curve (mean val score per saved checkpoint), one panel per
+    task, with the selected checkpoint's test score as a cross and the paper's score as a dotted
+    line: what a cell learned, and by when. Returns False when no cell has a curve."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    done = [c for c in cells if c.get("status") == "done" and c.get("val_curve")]
+    tasks = [t for t in table.tasks if any(c["task"] == t for c in done)]
+    if not tasks:
+        return False
+    fig = Figure(figsize=(4.2 * len(tasks), 3.6))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, len(tasks), squeeze=False)[0]
+    rows = {r.label: r for r in table.rows}
+    for ax, task in zip(axes, tasks):
+        for i, c in enumerate(x for x in done if x["task"] == task):
+            steps = [int(k) for k in c["val_curve"]]
+            colour = f"C{i % 10}"
+            label = f"{c['row']}, {c['demos']} demos" + (f", seed {c['seed']}" if len(table.seeds) > 1 else "")
+            ax.plot(steps, list(c["val_curve"].values()), marker="o", color=colour, label=label)
+            ax.plot([c["best_step"]], [c["test"]], marker="x", markersize=9, color=colour, linestyle="none")
+            paper = table.paper_score(rows[c["row"]], task, c["demos"]) if c["row"] in rows else None
+            if paper is not None:
+                ax.axhline(paper, color=colour, linestyle=":", linewidth=1)
+        ax.set_ylim(-2, 102)
+        ax.set_xlabel("training step")
+        ax.set_ylabel("val score (%); x: test of the selected step")
+        ax.set_title(task, fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(f"{table.title}, scale {table.scale or PAPER_SCALE}: validation curves "
+                 f"({table.eval['val_episodes']} episodes a point; dotted: the paper)", fontsize=9)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    ckpt.atomic_write_bytes(path, buf.getvalue())
+    return True
+
+
 def write_outputs(table: Table, cells: list[dict], out: Path) -> None:
     out = Path(out)
     ckpt.atomic_write_bytes(out / "table.md", markdown_table(table, cells).encode())
@@ -839,6 +880,7 @@ def write_outputs(table: Table, cells: list[dict], out: Path) -> None:
     ckpt.atomic_write_json(out / "cells.json", {"table": table.name, "scale": table.scale, "cells": cells})
     if any(c.get("status") == "done" for c in cells) or table.paper:
         average_plot(table, cells, out / "average.png")
+    curves_plot(table, cells, out / "curves.png")
 
 
 # ----------------------------------------------------------------------------- command line

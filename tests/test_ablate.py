@@ -261,7 +261,7 @@ def test_every_cell_prints_ours_with_its_interval_the_paper_and_the_difference(t
     assert (tmp_path / "avg.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_the_header_says_scale_recipe_episodes_machine_and_time():
+def test_the_header_says_scale_recipe_episodes_machine_and_time(tmp_path):
     from cliport.machine import cpu_name
 
     table = ablate.load_table(ROOT / "ablations" / "demo_conditioned.yaml", "cpu")
@@ -274,6 +274,11 @@ def test_the_header_says_scale_recipe_episodes_machine_and_time():
     assert "Machine: M1, 2 CPUs." in md
     assert "Time (wall, summed over the finished cells): 30 min" in md and "evaluation (val + test) 30 %" in md
     assert "| Transporter | block-insertion | 10 | 100.0 | [92.9, 100.0] wilson | 50 | 1 |  | 100.0 | +0.0 |" in md
+    # Each cell's val curve, with its test score and the paper's line.
+    assert not ablate.curves_plot(table, [], tmp_path / "none.png") and not (tmp_path / "none.png").exists()
+    cells[0]["val_curve"] = {"50": 40.0, "100": 85.0, "200": 95.0}
+    assert ablate.curves_plot(table, cells, tmp_path / "curves.png")
+    assert (tmp_path / "curves.png").read_bytes()[:4] == b"\x89PNG"
     smoke = ablate.markdown_table(ablate.load_table(ROOT / "ablations" / "demo_conditioned.yaml", "smoke"), [])
     assert "near 0 are expected" in smoke and cpu_name() in smoke
 
