@@ -59,11 +59,27 @@ def add_arguments(parser) -> None:
                         help="Ray: times a task is retried after its worker dies (default 2)")
 
 
+#: The resource tracker's notice when a killed driver leaves its pool's semaphores behind.
+_TRACKER_NOTICE = "ignore:resource_tracker:UserWarning"
+
+
+def _quiet_resource_tracker() -> None:
+    """A local pool's semaphores are registered with multiprocessing's resource tracker, which
+    unlinks them when a driver is killed (kill -9: nothing in the driver can run) and says so
+    ("There appear to be 5 leaked semaphore objects"). The tracker takes its warning options
+    from this process when it starts: let it clean up without the notice."""
+    import sys
+
+    if _TRACKER_NOTICE not in sys.warnoptions:
+        sys.warnoptions.append(_TRACKER_NOTICE)
+
+
 def executor(backend: str, max_workers: int, *, initializer: Callable | None = None, initargs: tuple = (),
              mp_context=None, address: str | None = None, max_retries: int = 2,
              resources: dict | None = None) -> cf.Executor:
     """An executor for ``backend`` (``local`` or ``ray``) with ``max_workers`` workers."""
     if backend == "local":
+        _quiet_resource_tracker()
         return cf.ProcessPoolExecutor(max_workers=max_workers, initializer=initializer, initargs=initargs,
                                       mp_context=mp_context or multiprocessing.get_context("spawn"))
     if backend == "ray":

@@ -180,11 +180,13 @@ def fake_env_factory(task: str, split: str, **options) -> FakeEnv:
     return FakeEnv(task, split, **options)
 
 
-def generate_and_kill(run: Path, n: int, at: int, backend: str = "local", step_delay: float = 0.3) -> tuple[int, str]:
+def generate_and_kill(run: Path, n: int, at: int, backend: str = "local", step_delay: float = 0.3,
+                      driver_only: bool = False) -> tuple[int, str]:
     """Start generating ``n`` fake-task train episodes into ``run`` with two workers in a driver
     process of its own session, wait (bounded) until ``at`` episodes are written, then SIGKILL the
-    session (the driver, its workers, its private Ray). Returns the driver's exit code and the
-    end of its stderr."""
+    session (the driver, its workers, its private Ray), or with ``driver_only`` the driver alone
+    (its workers and multiprocessing's resource tracker then end by themselves). Returns the
+    driver's exit code and the end of everything written to its stderr."""
     script = (
         "import sys; sys.path.insert(0, sys.argv[1]);"
         "from helpers import fake_env_factory;"
@@ -205,8 +207,15 @@ def generate_and_kill(run: Path, n: int, at: int, backend: str = "local", step_d
             time.sleep(0.05)
     finally:
         if proc.poll() is None:
+            if driver_only:
+                os.kill(proc.pid, signal.SIGKILL)
+            else:
+                os.killpg(proc.pid, signal.SIGKILL)
+        try:
+            _, err = proc.communicate(timeout=120)  # until the workers and the tracker let go of stderr
+        except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
-        _, err = proc.communicate()
+            _, err = proc.communicate()
     return proc.returncode, err.decode(errors="replace")[-2000:]
 
 

@@ -215,6 +215,14 @@ def test_resume_after_sigkill_of_parallel_run(tmp_path):
     assert verify_dataset(folder).ok
 
 
+def test_a_killed_parallel_driver_leaves_no_notice_behind(tmp_path):
+    """kill -9 of `demos --workers 2`'s driver alone: its workers stop and the resource tracker
+    cleans up the pool's semaphores without printing "leaked semaphore objects"."""
+    rc, err = generate_and_kill(tmp_path / "run", 10, at=2, driver_only=True)
+    assert rc == -9, err
+    assert "leaked" not in err and "resource_tracker" not in err, err
+
+
 def _children(pid: int) -> list[int]:
     """Live (not zombie) processes whose parent is ``pid``, from /proc."""
     out = []
