@@ -19,7 +19,6 @@ ones, and from their manifests, once a newer checkpoint is complete.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import re
@@ -64,7 +63,7 @@ class CheckpointError(CliportError, RuntimeError):
 # ----------------------------------------------------------------------------- atomic files
 
 from cliport.io import atomic_write_bytes, atomic_write_json, fsync_dir as _fsync_dir  # noqa: E402, F401  (shared helpers)
-from cliport.io import read_json as _read_json  # noqa: E402
+from cliport.io import file_sha256, read_json as _read_json  # noqa: E402
 
 
 def read_json(path: str | os.PathLike) -> Any:
@@ -72,12 +71,16 @@ def read_json(path: str | os.PathLike) -> Any:
     return _read_json(path, error=CheckpointError)
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+def file_records(folder: Path) -> dict:
+    """``{name: {"size", "sha256"}}`` of the files of a checkpoint folder (its manifest's
+    ``files``), each flushed to disk first; ``manifest.json`` itself is not listed."""
+    files = {}
+    for p in sorted(Path(folder).iterdir()):
+        if p.is_file() and p.name != "manifest.json":
+            with open(p, "rb") as f:
+                os.fsync(f.fileno())
+            files[p.name] = {"size": p.stat().st_size, "sha256": file_sha256(p)}
+    return files
 
 
 # ----------------------------------------------------------------------------- RNG states
@@ -204,7 +207,7 @@ def verify(folder: str | os.PathLike, only: tuple[str, ...] | list[str] | None =
         if size != info.get("size"):
             raise CheckpointError(
                 f"{path}: damaged checkpoint file (size {size} bytes, manifest says {info.get('size')})")
-        if _sha256(path) != info.get("sha256"):
+        if file_sha256(path) != info.get("sha256"):
             raise CheckpointError(f"{path}: damaged checkpoint file (SHA-256 does not match the manifest)")
     return manifest
 
@@ -263,12 +266,7 @@ def save_checkpoint(run_dir: str | os.PathLike, step: int, policy, optimizer: to
     atomic_save_tensors(tmp / "optimizer.safetensors", tensors)  # streamed, with open()'s file mode
     (tmp / "optimizer.json").write_text(json.dumps(meta, indent=1))
     (tmp / "state.json").write_text(json.dumps({"step": int(step), **state}))
-    files = {}
-    for p in sorted(tmp.iterdir()):
-        if p.is_file():
-            with open(p, "rb") as f:
-                os.fsync(f.fileno())
-            files[p.name] = {"size": p.stat().st_size, "sha256": _sha256(p)}
+    files = file_records(tmp)
     (tmp / "manifest.json").write_text(json.dumps({"step": int(step), "files": files}, indent=1))
     with open(tmp / "manifest.json", "rb") as f:
         os.fsync(f.fileno())

@@ -27,7 +27,6 @@ in float16). :func:`convert_checkpoint`:
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import re
@@ -40,6 +39,7 @@ from typing import Any, Callable
 import torch
 
 from cliport.errors import CliportError
+from cliport.io import file_sha256
 from cliport.convert.unpickle import DamagedFileError, LazyTensor, TorchCheckpoint, UnsafePickleError, to_plain
 
 __all__ = [
@@ -265,12 +265,6 @@ class Report:
     switches: list[str] = field(default_factory=list)
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _shape(t: LazyTensor) -> str:
@@ -346,15 +340,10 @@ def _replace_strings(node: Any, old: str, new: str) -> Any:
 
 
 def _write_manifest(folder: Path, step: int) -> None:
-    files = {}
-    for p in sorted(folder.iterdir()):
-        if p.is_file() and p.name != "manifest.json":
-            with open(p, "rb") as f:
-                os.fsync(f.fileno())
-            files[p.name] = {"size": p.stat().st_size, "sha256": _sha256(p)}
+    from cliport.checkpoint import file_records
     from cliport.io import atomic_write_json
 
-    atomic_write_json(folder / "manifest.json", {"step": int(step), "files": files})
+    atomic_write_json(folder / "manifest.json", {"step": int(step), "files": file_records(folder)})
 
 
 def convert_checkpoint(path: str | os.PathLike, out: str | os.PathLike, *, preset: str | None = None,
@@ -464,7 +453,7 @@ def convert_checkpoint(path: str | os.PathLike, out: str | os.PathLike, *, prese
     from cliport.io import atomic_write_bytes
 
     atomic_write_bytes(ckdir / "last", (final.name + "\n").encode())
-    run_json = {"converted_from": str(path.resolve()), "sha256": _sha256(path), "preset": preset,
+    run_json = {"converted_from": str(path.resolve()), "sha256": file_sha256(path), "preset": preset,
                 "data_dir": data_dir, "step": step}
     atomic_write_json(out / "run.json", run_json)
     atomic_write_json(out / "conversion.json", {

@@ -20,6 +20,7 @@ from torch import nn
 
 from cliport.registry import TEXT_ENCODERS, VISION_ENCODERS, SpecError, join_path
 
+from .backbone import check_rgb
 from .clip_tokens import ClipStyleText
 from .shared import (
     PRECISION_DTYPES,
@@ -184,12 +185,6 @@ def _clip_trunk(visual: nn.Module, x: torch.Tensor) -> list[torch.Tensor]:
     return feats
 
 
-def _check_rgb(rgb: torch.Tensor, who: str) -> None:
-    if not isinstance(rgb, torch.Tensor) or rgb.dim() != 4 or rgb.shape[1] != 3:
-        shape = tuple(rgb.shape) if isinstance(rgb, torch.Tensor) else type(rgb).__name__
-        raise ValueError(f"{who}.forward expects normalised RGB [N, 3, H, W], got {shape}")
-
-
 @VISION_ENCODERS.register("clip_rn50")
 class ClipRN50(FrozenHolder):
     """CLIP's modified ResNet50 up to layer4 (the attention pool is never run).
@@ -241,7 +236,7 @@ class ClipRN50(FrozenHolder):
         return self.shared.visual if self.shared_entry is not None else self.visual
 
     def forward(self, rgb: torch.Tensor) -> list[torch.Tensor]:
-        _check_rgb(rgb, type(self).__name__)
+        check_rgb(rgb, type(self).__name__)
         visual = self.backbone
         x = rgb.to(visual.conv1.weight.dtype)
         if self.frozen:

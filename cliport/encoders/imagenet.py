@@ -20,7 +20,7 @@ from torch import nn
 
 from cliport.registry import VISION_ENCODERS, SpecError, join_path
 
-from .clip import _check_rgb
+from .backbone import check_rgb
 from .shared import (
     FrozenHolder,
     WeightsNotFoundError,
@@ -180,7 +180,7 @@ class ImageNetRN50(FrozenHolder):
         return self.shared if self.shared_entry is not None else self.resnet
 
     def forward(self, rgb: torch.Tensor) -> list[torch.Tensor]:
-        _check_rgb(rgb, type(self).__name__)
+        check_rgb(rgb, type(self).__name__)
         net = self.backbone
         x = rgb.to(net.conv1.weight.dtype)
         if self.frozen:

@@ -22,7 +22,7 @@ import pybullet
 from gymnasium import spaces
 from pybullet_utils import bullet_client
 
-from ..geometry import BOUNDS, IMAGE_SHAPE, TASK_BOUNDS, pix_to_xyz
+from ..geometry import BOUNDS, IMAGE_SHAPE, TASK_BOUNDS, pix_to_xyz, quat_from_yaw
 from . import assets, cameras, footprint, heightmap
 from .grippers import END_EFFECTORS, TOOL_MOUNTS, robot_urdf
 from .primitives import PRIMITIVES
@@ -514,8 +514,8 @@ class CliportEnv(gym.Env):
                 break
         motion_failed = False
         if failure is None:
-            pose0 = (pick[:3], _yaw_quat(pick[3]))
-            pose1 = (place[:3], _yaw_quat(place[3]))
+            pose0 = (pick[:3], np.array(quat_from_yaw(pick[3])))
+            pose1 = (place[:3], np.array(quat_from_yaw(place[3])))
             primitive = PRIMITIVES[self.task.primitive](**self.task.primitive_options)
             result = primitive(self, pose0, pose1)
             if not result.ok:
@@ -598,5 +598,3 @@ def _disconnect(client) -> None:
         pass
 
 
-def _yaw_quat(yaw: float):
-    return np.array([0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)])
