@@ -96,18 +96,9 @@ LANGUAGE_TRAIN_TASKS = (
     "towers-of-hanoi-seq-unseen-colors",
 )
 
-ATTR_HELD_OUT_TASKS = (
-    "align-rope",
-    "packing-shapes",
-    "assembling-kits-seq-unseen-colors",
-    "packing-boxes-pairs-unseen-colors",
-    "packing-unseen-google-objects-seq",
-    "packing-unseen-google-objects-group",
-    "put-block-in-bowl-unseen-colors",
-    "stack-block-pyramid-seq-unseen-colors",
-    "separating-piles-unseen-colors",
-    "towers-of-hanoi-seq-unseen-colors",
-)
+#: The tasks a multi-attr row holds out (``multi-attr-TASK``): the unseen task of each of the ten
+#: language-conditioned families, the same ten the multi-task group trains on.
+ATTR_HELD_OUT_TASKS = LANGUAGE_TRAIN_TASKS
 
 
 def _attr_group(held_out: str) -> dict[str, Any]:

@@ -23,6 +23,7 @@ from cliport.registry import TEXT_ENCODERS, Range
 
 from .hf_tokens import TransformersText
 from .shared import (
+    hf_cache_dir,
     FrozenHolder,
     LRUCache,
     Ref,
@@ -50,19 +51,10 @@ def _transformers():
     return transformers
 
 
-def _hf_cache_dir() -> str:
-    try:
-        from huggingface_hub import constants
-
-        return str(constants.HF_HUB_CACHE)
-    except ImportError:  # pragma: no cover
-        return "the Hugging Face hub cache"
-
-
 def _missing(what: str, name: str, option: str, err: Exception, example: str) -> WeightsNotFoundError:
     return WeightsNotFoundError(
         f"DistilBERT {what} {name!r} is not available: transformers looks for it in the Hugging Face hub cache "
-        f"({_hf_cache_dir()}) and could not download it ({str(err).splitlines()[0] if str(err) else type(err).__name__}). "
+        f"({hf_cache_dir()}) and could not download it ({str(err).splitlines()[0] if str(err) else type(err).__name__}). "
         f"Download it once with network access (python -c \"import transformers; {example}('{name}')\"), "
         f"or set the spec option '{spec_option_path(option)}' to a local "
         + ("directory written by save_pretrained." if option == "weights" else

@@ -23,6 +23,7 @@ from cliport.registry import TEXT_ENCODERS, VISION_ENCODERS, SpecError, join_pat
 from .backbone import check_rgb
 from .clip_tokens import ClipStyleText
 from .shared import (
+    hf_cache_dir,
     PRECISION_DTYPES,
     FrozenHolder,
     LRUCache,
@@ -54,15 +55,6 @@ def clip_tags() -> list[str]:
     import open_clip
 
     return list(open_clip.list_pretrained_tags_by_model(CLIP_MODEL_NAME))
-
-
-def _hf_cache_dir() -> str:
-    try:
-        from huggingface_hub import constants
-
-        return str(constants.HF_HUB_CACHE)
-    except ImportError:  # pragma: no cover
-        return "the Hugging Face hub cache"
 
 
 def _is_torchscript(path: str) -> bool:
@@ -122,7 +114,7 @@ def load_clip(weights: str | None, *, seeded: bool = False) -> nn.Module:
         except (RuntimeError, OSError) as err:
             raise WeightsNotFoundError(
                 f"CLIP {CLIP_MODEL_NAME} weights {weights!r} are not available: open_clip looks for them in the "
-                f"Hugging Face hub cache ({_hf_cache_dir()}) and could not download them ({err}). Download them once "
+                f"Hugging Face hub cache ({hf_cache_dir()}) and could not download them ({err}). Download them once "
                 f"with network access (python -c \"import open_clip; open_clip.create_model('{CLIP_MODEL_NAME}', "
                 f"pretrained='{weights}')\"), or set the spec option '{spec_option_path('weights')}' to a local file: "
                 f"a CLIP state dict (.safetensors, .pt, .bin) or OpenAI's TorchScript RN50.pt."

@@ -26,9 +26,9 @@ from torch import nn
 from cliport.registry import TEXT_ENCODERS, Range, SpecError, join_path
 
 from .backbone import report_once
-from .clip import _hf_cache_dir
 from .hf_tokens import TransformersText
 from .shared import (
+    hf_cache_dir,
     FrozenHolder,
     LRUCache,
     Ref,
@@ -56,7 +56,7 @@ def _transformers():
 def _offline_error(what: str, name: str, option: str, err: Exception, example: str) -> WeightsNotFoundError:
     first = str(err).splitlines()[0] if str(err) else type(err).__name__
     return WeightsNotFoundError(
-        f"Hugging Face {what} {name!r} is not available: transformers looks for it in the hub cache ({_hf_cache_dir()}) "
+        f"Hugging Face {what} {name!r} is not available: transformers looks for it in the hub cache ({hf_cache_dir()}) "
         f"and could not download it ({first}). Download it once with network access "
         f"(python -c \"import transformers; {example}('{name}')\"), or set the spec option "
         f"'{spec_option_path(option)}' to a local directory written by save_pretrained"

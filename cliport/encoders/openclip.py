@@ -25,9 +25,10 @@ from torch import nn
 from cliport.registry import TEXT_ENCODERS, VISION_ENCODERS, SpecError, join_path
 
 from .backbone import PyramidEncoder, check_model_name, meta_build, quiet_logger, report_once
-from .clip import CLIP_MODEL_NAME, _hf_cache_dir, clip_convert, load_clip
+from .clip import CLIP_MODEL_NAME, clip_convert, load_clip
 from .clip_tokens import ClipStyleText
 from .shared import (
+    hf_cache_dir,
     FrozenHolder,
     LRUCache,
     Ref,
@@ -84,7 +85,7 @@ def load_open_clip(model: str, weights: str | None, *, seeded: bool = False) -> 
         except (RuntimeError, OSError) as err:
             raise WeightsNotFoundError(
                 f"open_clip {model} weights {weights!r} are not available: open_clip looks for them in the Hugging "
-                f"Face hub cache ({_hf_cache_dir()}) and could not download them ({str(err).splitlines()[0]}). "
+                f"Face hub cache ({hf_cache_dir()}) and could not download them ({str(err).splitlines()[0]}). "
                 f"Download them once with network access (python -c \"import open_clip; open_clip.create_model("
                 f"'{model}', pretrained='{weights}')\"), or set the spec option '{spec_option_path('weights')}' to a "
                 f"local checkpoint file, or to null for random initialisation."
@@ -321,7 +322,7 @@ def open_clip_tokenizer(model: str):
         except (OSError, ValueError, RuntimeError) as err:
             raise WeightsNotFoundError(
                 f"the tokenizer of open_clip {model} is not available: it comes from the Hugging Face hub "
-                f"(cache {_hf_cache_dir()}) and could not be loaded ({str(err).splitlines()[0]}). Download it once "
+                f"(cache {hf_cache_dir()}) and could not be loaded ({str(err).splitlines()[0]}). Download it once "
                 f"with network access (python -c \"import open_clip; open_clip.get_tokenizer('{model}')\")."
             ) from None
     return _tokenizers[model]

@@ -29,6 +29,7 @@ from cliport.errors import CliportError
 from cliport.registry import current_path, join_path
 
 __all__ = [
+    "hf_cache_dir",
     "WeightsNotFoundError",
     "LRUCache",
     "Ref",
@@ -66,6 +67,17 @@ DEFAULT_CACHE_SIZE = 4096
 
 class WeightsNotFoundError(CliportError, FileNotFoundError):
     """Named pretrained weights are not in the local cache and cannot be downloaded."""
+
+
+def hf_cache_dir() -> str:
+    """The Hugging Face hub cache folder, for error messages (open_clip, timm and transformers
+    all download there)."""
+    try:
+        from huggingface_hub import constants
+
+        return str(constants.HF_HUB_CACHE)
+    except ImportError:  # pragma: no cover - huggingface_hub ships with open_clip
+        return "the Hugging Face hub cache"
 
 
 def is_offline() -> bool:

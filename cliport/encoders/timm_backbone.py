@@ -24,8 +24,7 @@ from torch import nn
 from cliport.registry import VISION_ENCODERS, SpecError, join_path
 
 from .backbone import PyramidEncoder, check_model_name, meta_build, report_once
-from .clip import _hf_cache_dir
-from .shared import WeightsNotFoundError, seeded_init, source_id, spec_option_path
+from .shared import WeightsNotFoundError, hf_cache_dir, seeded_init, source_id, spec_option_path
 from .vit import SimpleFeaturePyramid, check_blocks, make_timm_vit_dynamic, timm_vit_tokens, vit_input
 
 __all__ = ["TimmVision", "load_timm", "timm_plan"]
@@ -82,7 +81,7 @@ def load_timm(model: str, weights: str | None, *, features: bool, out_indices: t
         except (RuntimeError, OSError, ValueError) as err:
             raise WeightsNotFoundError(
                 f"timm {model} pretrained weights are not available: timm looks for them in the Hugging Face hub "
-                f"cache ({_hf_cache_dir()}) and could not download them ({str(err).splitlines()[0]}). Download them "
+                f"cache ({hf_cache_dir()}) and could not download them ({str(err).splitlines()[0]}). Download them "
                 f"once with network access (python -c \"import timm; timm.create_model('{model}', pretrained=True)\"), "
                 f"or set the spec option '{spec_option_path('weights')}' to a local checkpoint file, or to null."
             ) from None
