@@ -54,24 +54,27 @@ def _weights_enum(name: str):
     return members.get(name) or members.get(name.upper())
 
 
-def _download(enum) -> dict[str, torch.Tensor]:
+def download_torchvision(model: str, enum, how: str) -> dict[str, torch.Tensor]:
+    """The state dict of torchvision weights ``enum`` of ``model``, from torchvision's cache or
+    downloaded there; :class:`WeightsNotFoundError` (with ``how`` to get them) when neither works,
+    at once when offline mode (HF_HUB_OFFLINE) forbids downloading."""
     cache_dir = os.path.join(torch.hub.get_dir(), "checkpoints")
     filename = os.path.basename(enum.url)
-    how = (f"Download it once with network access (python -c \"import torchvision; "
-           f"torchvision.models.resnet50(weights='{enum.name}')\"), or set the spec option "
-           f"'{spec_option_path('weights')}' to a local ResNet50 state-dict file (.safetensors, .pt, .pth).")
+    missing = f"torchvision {model} weights {enum.name} ({filename}) are not in torchvision's cache {cache_dir}"
     if not os.path.isfile(os.path.join(cache_dir, filename)) and is_offline():
-        raise WeightsNotFoundError(
-            f"torchvision ResNet50 weights {enum.name} ({filename}) are not in torchvision's cache {cache_dir} "
-            f"and offline mode (HF_HUB_OFFLINE) forbids downloading them from {enum.url}. {how}"
-        )
+        raise WeightsNotFoundError(f"{missing} and offline mode (HF_HUB_OFFLINE) forbids downloading them from "
+                                   f"{enum.url}. {how}")
     try:
         return enum.get_state_dict(progress=False, check_hash=True)
     except (urllib.error.URLError, ConnectionError, TimeoutError, OSError) as err:
-        raise WeightsNotFoundError(
-            f"torchvision ResNet50 weights {enum.name} ({filename}) are not in torchvision's cache {cache_dir} "
-            f"and could not be downloaded from {enum.url} ({err}). {how}"
-        ) from None
+        raise WeightsNotFoundError(f"{missing} and could not be downloaded from {enum.url} ({err}). {how}") from None
+
+
+def _download(enum) -> dict[str, torch.Tensor]:
+    return download_torchvision("ResNet50", enum, (
+        f"Download it once with network access (python -c \"import torchvision; "
+        f"torchvision.models.resnet50(weights='{enum.name}')\"), or set the spec option "
+        f"'{spec_option_path('weights')}' to a local ResNet50 state-dict file (.safetensors, .pt, .pth)."))
 
 
 def _load_into(model: nn.Module, state: dict[str, torch.Tensor], where: str) -> None:

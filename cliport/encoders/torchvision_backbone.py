@@ -17,7 +17,6 @@ torchvision's cache, ``TORCH_HOME``), a local state-dict file, or ``None`` (rand
 from __future__ import annotations
 
 import os
-import urllib.error
 from functools import lru_cache
 from typing import Literal
 
@@ -27,8 +26,8 @@ from torch import nn
 from cliport.registry import VISION_ENCODERS, SpecError, join_path
 
 from .backbone import PyramidEncoder, check_model_name, meta_build, report_once
-from .imagenet import IMAGENET_MEAN, IMAGENET_STD, _resnet_trunk, load_resnet50
-from .shared import WeightsNotFoundError, is_offline, read_state_dict, seeded_init, source_id, spec_option_path
+from .imagenet import IMAGENET_MEAN, IMAGENET_STD, _resnet_trunk, download_torchvision, load_resnet50
+from .shared import read_state_dict, seeded_init, source_id, spec_option_path
 
 __all__ = ["TorchvisionVision", "load_torchvision"]
 
@@ -69,19 +68,10 @@ def _strip_classifier(m: nn.Module) -> nn.Module:
 
 
 def _download(model: str, enum) -> dict[str, torch.Tensor]:
-    cache_dir = os.path.join(torch.hub.get_dir(), "checkpoints")
-    filename = os.path.basename(enum.url)
-    how = (f"Download it once with network access (python -c \"import torchvision; torchvision.models.get_model("
-           f"'{model}', weights='{enum.name}')\"), or set the spec option '{spec_option_path('weights')}' to a local "
-           f"state-dict file (.safetensors, .pt, .pth), or to null.")
-    if not os.path.isfile(os.path.join(cache_dir, filename)) and is_offline():
-        raise WeightsNotFoundError(f"torchvision {model} weights {enum.name} ({filename}) are not in torchvision's cache "
-                                   f"{cache_dir} and offline mode (HF_HUB_OFFLINE) forbids downloading them. {how}")
-    try:
-        return enum.get_state_dict(progress=False, check_hash=True)
-    except (urllib.error.URLError, ConnectionError, TimeoutError, OSError) as err:
-        raise WeightsNotFoundError(f"torchvision {model} weights {enum.name} ({filename}) are not in torchvision's cache "
-                                   f"{cache_dir} and could not be downloaded ({err}). {how}") from None
+    return download_torchvision(model, enum, (
+        f"Download it once with network access (python -c \"import torchvision; torchvision.models.get_model("
+        f"'{model}', weights='{enum.name}')\"), or set the spec option '{spec_option_path('weights')}' to a local "
+        f"state-dict file (.safetensors, .pt, .pth), or to null."))
 
 
 def load_torchvision(model: str, weights: str | None, *, seeded: bool = False) -> nn.Module:
