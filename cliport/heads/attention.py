@@ -16,7 +16,7 @@ from typing import Annotated, ClassVar, Literal
 import torch
 from torch import nn
 
-from cliport.heads.losses import HeadOutput, Reduction, decode, heatmap_cross_entropy
+from cliport.heads.losses import HeatmapHead, Reduction
 from cliport.heads.rotation import rotate, rotation_angles
 from cliport.registry import DERIVED, HEADS, Child, Range, SpecError, join_path
 from cliport.streams.fcn import build_fcn
@@ -37,7 +37,7 @@ def square_padding(h: int, w: int) -> tuple[int, int, int, int]:
 
 
 @HEADS.register("attention")
-class Attention(nn.Module):
+class Attention(HeatmapHead, nn.Module):
     """Pick affordances ``[B, R, H, W]`` for an image and an optional language goal."""
 
     kind: ClassVar[HeadKind] = "pick"
@@ -92,17 +92,6 @@ class Attention(nn.Module):
         logits = self.fcn(x, self._lang(goal))  # [B*R, 1, S, S]
         logits = rotate(logits, -angles, center).reshape(b, r, side, side)
         return logits[:, :, top:top + h, left:left + w]
-
-    def loss_from_logits(self, logits: torch.Tensor, pixel: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
-        return heatmap_cross_entropy(logits, pixel, theta, self.loss_reduction)
-
-    def loss(self, image, goal, pixel, theta, pivot=None) -> torch.Tensor:
-        """Cross-entropy against the one-hot label at ``(rotation_index(theta), u, v)``."""
-        return self.loss_from_logits(self(image, goal, pivot), pixel, theta)
-
-    @torch.no_grad()
-    def predict(self, image, goal=None, pivot=None) -> HeadOutput:
-        return decode(self(image, goal, pivot))
 
     def extra_repr(self) -> str:
         return (f"n_rotations={self.n_rotations}, pad_to_square={self.pad_to_square}, "

@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 
 __all__ = ["HeadOutput", "Reduction", "rotation_indices", "label_indices", "heatmap_cross_entropy",
-           "heatmap_softmax", "decode"]
+           "heatmap_softmax", "decode", "HeatmapHead"]
 
 Reduction = Literal["mean", "sum"]
 
@@ -88,3 +88,22 @@ def decode(logits: torch.Tensor) -> HeadOutput:
     pixel = torch.stack([rest // w, rest % w], dim=1)
     theta = rot.to(torch.float32) * (2.0 * math.pi / r)
     return HeadOutput(pixel=pixel, theta=theta, heatmap=heatmap)
+
+
+class HeatmapHead:
+    """What the pick (attention) and place (transport) heads share: their forward returns logits
+    ``[B, R, H, W]`` over rotations x pixels, trained by :func:`heatmap_cross_entropy` against the
+    one-hot label (reduced by the head's ``loss_reduction``) and decoded by :func:`decode`."""
+
+    loss_reduction: Reduction
+
+    def loss_from_logits(self, logits: torch.Tensor, pixel: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+        return heatmap_cross_entropy(logits, pixel, theta, self.loss_reduction)
+
+    def loss(self, image, goal, pixel, theta, pivot=None) -> torch.Tensor:
+        """Cross-entropy against the one-hot label at ``(rotation_index(theta), u, v)``."""
+        return self.loss_from_logits(self(image, goal, pivot), pixel, theta)
+
+    @torch.no_grad()
+    def predict(self, image, goal=None, pivot=None) -> HeadOutput:
+        return decode(self(image, goal, pivot))

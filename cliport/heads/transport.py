@@ -28,7 +28,7 @@ from torch import nn
 
 from cliport.heads.attention import HeadKind, Rotations
 from cliport.heads.correlation import transport_correlation
-from cliport.heads.losses import HeadOutput, Reduction, decode, heatmap_cross_entropy
+from cliport.heads.losses import HeatmapHead, Reduction
 from cliport.heads.rotation import rotated_crops, rotation_angles
 from cliport.registry import DERIVED, HEADS, Child, MultipleOf, Range, SpecError, join_path
 from cliport.streams.fcn import build_fcn
@@ -56,7 +56,7 @@ def check_pivot(pivot, batch: int, where: str) -> torch.Tensor:
 
 
 @HEADS.register("transport")
-class Transport(nn.Module):
+class Transport(HeatmapHead, nn.Module):
     """Place affordances ``[B, R, H, W]`` given the image, the goal and the pick pixel."""
 
     kind: ClassVar[HeadKind] = "place"
@@ -147,17 +147,6 @@ class Transport(nn.Module):
         pivot = check_pivot(pivot, image.shape[0], "transport").to(image.device)
         key, kernels = self.features(image, goal, pivot)
         return self.correlate(key, kernels, image.shape[-2:])
-
-    def loss_from_logits(self, logits: torch.Tensor, pixel: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
-        return heatmap_cross_entropy(logits, pixel, theta, self.loss_reduction)
-
-    def loss(self, image, goal, pixel, theta, pivot=None) -> torch.Tensor:
-        """Cross-entropy against the one-hot label at ``(rotation_index(theta), u, v)``."""
-        return self.loss_from_logits(self(image, goal, pivot), pixel, theta)
-
-    @torch.no_grad()
-    def predict(self, image, goal=None, pivot=None) -> HeadOutput:
-        return decode(self(image, goal, pivot))
 
     def extra_repr(self) -> str:
         return (f"n_rotations={self.n_rotations}, crop_size={self.crop_size}, kernel_dim={self.kernel_dim}, "
