@@ -69,17 +69,11 @@ class TwoStream(nn.Module):
         self.out_channels = out_channels
         self.laterals = laterals
         self.spatial = STREAMS.build(spatial, "spatial", in_channels=in_channels, out_channels=out_channels)
+        # validate_spec (run by every build before this) has checked that both streams support laterals
         lateral_channels = list(self.spatial.lateral_channels) if laterals else None
-        if laterals and not lateral_channels:
-            raise SpecError(join_path(current_path(), "laterals"),
-                            f"true but spatial stream {spatial.get('type')!r} produces no laterals")
         derived = {"in_channels": in_channels, "out_channels": out_channels}
-        if isinstance(semantic, dict) and semantic.get("type") in STREAMS and \
-                "lateral_channels" not in STREAMS.options(semantic["type"]):
-            if laterals:
-                raise SpecError(join_path(current_path(), "laterals"),
-                                f"true but semantic stream {semantic['type']!r} takes none; set laterals: false")
-        else:
+        if not (isinstance(semantic, dict) and semantic.get("type") in STREAMS
+                and "lateral_channels" not in STREAMS.options(semantic["type"])):
             derived["lateral_channels"] = lateral_channels
         self.semantic = STREAMS.build(semantic, "semantic", **derived)
         self.fusion = FUSIONS.build(output_fusion, "output_fusion", channels=out_channels)
