@@ -19,6 +19,7 @@ must be on a file system every node sees.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import multiprocessing
 import os
 import socket
@@ -57,6 +58,18 @@ def add_arguments(parser) -> None:
                         help="Ray cluster to join ('auto', 'ray://HOST:10001'); default: start a local Ray")
     parser.add_argument("--max-retries", type=int, default=2,
                         help="Ray: times a task is retried after its worker dies (default 2)")
+
+
+@contextlib.contextmanager
+def cancelling(futures):
+    """Inside the block, an exception (a failed task, Ctrl-C) cancels every future of
+    ``futures`` (a collection, read when it happens) that has not started, then propagates."""
+    try:
+        yield
+    except BaseException:
+        for fut in list(futures):
+            fut.cancel()
+        raise
 
 
 #: The resource tracker's notice when a killed driver leaves its pool's semaphores behind.

@@ -671,13 +671,9 @@ def _run(jobs: list[tuple[_Output, dict]], workers: int, progress: bool, *, back
         with backends.executor(backend, max(1, min(workers, len(jobs))), initializer=_worker_init,
                                initargs=(parent,), address=address, max_retries=max_retries) as pool:
             futures = {pool.submit(_convert_one, job): output for output, job in jobs}
-            try:
+            with backends.cancelling(futures):
                 for fut in cf.as_completed(futures):
                     done(futures[fut], fut.result())
-            except BaseException:
-                for fut in futures:
-                    fut.cancel()
-                raise
     finally:
         if bar is not None:
             bar.close()

@@ -712,7 +712,7 @@ def generate(
                         initargs=(task, split, env_factory, env_options, sys_path, True, parent),
                     ) as pool:
                         futures: dict[cf.Future, int] = {}
-                        try:
+                        with backends.cancelling(futures):
                             while True:
                                 if error is None and next_k != -1:
                                     for s in next_seeds(workers - len(futures)):
@@ -734,10 +734,6 @@ def generate(
                                     for fut in list(futures):
                                         if fut.cancel():
                                             pending_seeds.remove(futures.pop(fut))
-                        except BaseException:
-                            for fut in futures:
-                                fut.cancel()
-                            raise
         finally:
             if bar is not None:
                 bar.close()
