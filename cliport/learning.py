@@ -5,9 +5,10 @@ that are missing, trains ``preset`` on ``task`` with a checkpoint at step 0 (the
 policy, the floor of the curve) and at every step of ``save_steps``, scores every checkpoint on
 the same stored scenes with the evaluator (``cliport.evaluate``), and writes
 
-* ``OUT/curve.jsonl``: one JSON line per checkpoint (step, mean score, success rate, the
-  training loss near that step, the seconds spent training up to it);
-* ``OUT/curve.png``: score against training steps.
+* ``OUT/curve.jsonl``: one JSON line per checkpoint (step, mean score with its 95 % interval
+  over the scored episodes (``ci95``, :mod:`cliport.intervals`), success rate, the training
+  loss near that step, the seconds spent training up to it);
+* ``OUT/curve.png``: score against training steps, the intervals shaded.
 
 Training and evaluation resume (finished checkpoints and scored scenes are not redone), so a
 curve can be extended by calling it again with more steps. ``bench/bench_learning.py`` and
@@ -21,6 +22,7 @@ from pathlib import Path
 from typing import Sequence
 
 from cliport import checkpoint as ckpt
+from cliport.intervals import score_interval
 
 __all__ = ["learning_curve", "plot_curves", "read_curve", "ensure_split"]
 
@@ -110,11 +112,13 @@ def learning_curve(preset: str | dict, task: str, demos: int, steps: int, out: s
     for step_key, score in summary["scores"].items():
         step = int(step_key)
         rec = ckpt.read_json(ev.result_path(run, task, split, step))
+        interval = score_interval([float(e["score"]) for e in rec["episodes"]])
         records.append({
             "label": label or f"{preset if isinstance(preset, str) else 'spec'} {task} n={demos}",
             "preset": preset if isinstance(preset, str) else None, "task": task, "demos": int(demos),
             "split": split, "episodes": len(summary["seeds"]), "step": step, "score": float(score),
             "success_rate": float(rec["success_rate"]), "loss": _loss_near(metrics, step),
+            "ci95": [interval.low, interval.high], "ci_method": interval.method,
             "train_seconds": None if per_step is None else per_step * step,
             "overrides": list(overrides or []), "amp": amp, "channels_last": bool(channels_last),
             "batch_size": int(batch_size), "seed": int(seed), "augment": bool(augment),
@@ -138,7 +142,11 @@ def plot_curves(curves: Sequence[Sequence[dict]], path: str | Path, title: str |
             continue
         xs = [r["step"] for r in records]
         ys = [r["score"] for r in records]
-        ax.plot(xs, ys, marker="o", label=f"{records[0]['label']} ({records[0]['episodes']} {records[0]['split']} ep.)")
+        line, = ax.plot(xs, ys, marker="o",
+                        label=f"{records[0]['label']} ({records[0]['episodes']} {records[0]['split']} ep.)")
+        if all("ci95" in r for r in records):  # the 95 % interval of each point (cliport.intervals)
+            ax.fill_between(xs, [r["ci95"][0] for r in records], [r["ci95"][1] for r in records],
+                            color=line.get_color(), alpha=0.15, linewidth=0)
     ax.set_xlabel("training steps")
     ax.set_ylabel("mean score (%)")
     ax.set_ylim(-5, 105)

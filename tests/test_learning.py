@@ -118,6 +118,10 @@ def test_learning_curve_scores_every_checkpoint_and_draws_it(tmp_path):
     assert [r["step"] for r in records] == [0, 1, 2]
     assert all(0.0 <= r["score"] <= 100.0 and r["episodes"] == 1 and r["split"] == "val" for r in records)
     assert records[0]["loss"] is None and records[2]["loss"]["total"] > 0
+    # Each point carries its 95 % interval: one episode says almost nothing.
+    for r in records:
+        low, high = r["ci95"]
+        assert low <= r["score"] <= high and (high - low > 50 or r["ci_method"] == "bootstrap")
     assert read_curve(tmp_path / "curve" / "curve.jsonl") == records
     png = (tmp_path / "curve" / "curve.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
