@@ -58,7 +58,9 @@ def score_interval(scores: Sequence[float], confidence: float = CONFIDENCE, seed
         k = int(np.isclose(x, 100.0).sum())
         ci = stats.binomtest(k, x.size).proportion_ci(confidence_level=confidence, method="wilson")
         return ScoreInterval(mean, 100.0 * float(ci.low), 100.0 * float(ci.high), int(x.size), "wilson")
-    if np.allclose(x, x[0]) or x.size < 2:
+    if x.size < 2:  # one partial-credit episode says nothing about the spread
+        return ScoreInterval(mean, 0.0, 100.0, 1, "bootstrap")
+    if np.allclose(x, x[0]):
         return ScoreInterval(mean, mean, mean, int(x.size), "bootstrap")
     res = stats.bootstrap((x,), np.mean, confidence_level=confidence, n_resamples=BOOTSTRAP_RESAMPLES,
                           method="BCa", rng=np.random.default_rng(seed))

@@ -47,6 +47,11 @@ def test_partial_credit_uses_a_seeded_bootstrap_that_covers_the_mean():
     assert 0.88 <= hits / 200 <= 0.99
 
 
+def test_one_partial_credit_episode_spans_the_whole_range():
+    iv = score_interval([50.0])
+    assert (iv.low, iv.high, iv.method) == (0.0, 100.0, "bootstrap")
+
+
 def test_seeds_are_pooled_and_their_spread_reported_from_three():
     two = pooled_interval([[100.0, 0.0], [100.0, 100.0]])
     assert two.episodes == 4 and two.seeds == 2 and two.seed_std is None and two.mean == 75.0

@@ -121,7 +121,7 @@ def test_learning_curve_scores_every_checkpoint_and_draws_it(tmp_path):
     # Each point carries its 95 % interval: one episode says almost nothing.
     for r in records:
         low, high = r["ci95"]
-        assert low <= r["score"] <= high and (high - low > 50 or r["ci_method"] == "bootstrap")
+        assert low <= r["score"] <= high and high - low > 50
     assert read_curve(tmp_path / "curve" / "curve.jsonl") == records
     png = (tmp_path / "curve" / "curve.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
