@@ -843,7 +843,7 @@ def curves_plot(table: Table, cells: list[dict], path: Path) -> bool:
     tasks = [t for t in table.tasks if any(c["task"] == t for c in done)]
     if not tasks:
         return False
-    fig = Figure(figsize=(4.2 * len(tasks), 3.6))
+    fig = Figure(figsize=(max(6.5, 4.2 * len(tasks)), 3.8))
     FigureCanvasAgg(fig)
     axes = fig.subplots(1, len(tasks), squeeze=False)[0]
     rows = {r.label: r for r in table.rows}
@@ -859,12 +859,12 @@ def curves_plot(table: Table, cells: list[dict], path: Path) -> bool:
                 ax.axhline(paper, color=colour, linestyle=":", linewidth=1)
         ax.set_ylim(-2, 102)
         ax.set_xlabel("training step")
-        ax.set_ylabel("val score (%); x: test of the selected step")
+        ax.set_ylabel("score (%)")
         ax.set_title(task, fontsize=9)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-    fig.suptitle(f"{table.title}, scale {table.scale or PAPER_SCALE}: validation curves "
-                 f"({table.eval['val_episodes']} episodes a point; dotted: the paper)", fontsize=9)
+    fig.suptitle(f"{table.name}, scale {table.scale or PAPER_SCALE}: val score by step ({table.eval['val_episodes']} "
+                 f"episodes a point), x: test score of the selected step, dotted: the paper", fontsize=9)
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)
