@@ -792,7 +792,9 @@ def average_plot(table: Table, cells: list[dict], path: Path, key: str | None = 
     groups = {"seen": [t for t in table.tasks if "unseen" not in t],
               "unseen": [t for t in table.tasks if "unseen" in t]}
     groups = {k: v for k, v in groups.items() if v}
-    fig = Figure(figsize=(5.5 * len(groups), 4.2))
+    if list(groups) == ["seen"]:  # no seen/unseen variants: one panel of every task
+        groups = {"all": groups["seen"]}
+    fig = Figure(figsize=(max(6.5, 5.5 * len(groups)), 4.4))
     FigureCanvasAgg(fig)
     axes = fig.subplots(1, len(groups), squeeze=False)
     for ax, (name, tasks) in zip(axes[0], groups.items()):
@@ -825,7 +827,10 @@ def average_plot(table: Table, cells: list[dict], path: Path, key: str | None = 
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7)
-    fig.suptitle(f"{table.title}, scale {table.scale or PAPER_SCALE}", fontsize=10)
+    import textwrap
+
+    fig.suptitle("\n".join(textwrap.wrap(f"{table.title}, scale {table.scale or PAPER_SCALE}; hollow markers: "
+                                          "the paper", 90)), fontsize=9)
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=120)
