@@ -264,10 +264,22 @@ def test_cache_budget_respected_lru(root):
 def test_corrupted_episode_error_when_training_loads(tmp_path):
     rep = generate("task-x", "train", 2, tmp_path, env_factory=fake_env_factory, progress=False)
     victim = rep.path / "episodes" / f"seed-{rep.seeds[0]:06d}.npz"
-    victim.write_bytes(victim.read_bytes()[:500])
+    original = victim.read_bytes()
+    # Truncated: the size no longer matches the manifest, so opening the dataset names it.
+    victim.write_bytes(original[:500])
+    with pytest.raises(EpisodeError, match="truncated or replaced") as e:
+        DemoDataset(rep.path, cache_bytes=0)
+    assert str(victim) in str(e.value)
+    # Damaged inside at the same size: loading it names the file.
+    damaged = bytearray(original)
+    damaged[len(damaged) // 2:len(damaged) // 2 + 64] = bytes(64)
+    victim.write_bytes(bytes(damaged))
     ds = DemoDataset(rep.path, cache_bytes=0)
     with pytest.raises(EpisodeError) as e:
         ds.sample(np.random.default_rng(0), 0, 0)
+    assert str(victim) in str(e.value)
+    with pytest.raises(EpisodeError) as e:
+        ds.check_episodes()
     assert str(victim) in str(e.value)
     (rep.path / "manifest.json").write_text("{not json")
     with pytest.raises(EpisodeError, match="manifest.json: invalid JSON"):

@@ -364,7 +364,7 @@ def convert_checkpoint(path: str | os.PathLike, out: str | os.PathLike, *, prese
     from safetensors.torch import save_file
 
     path, out = Path(path), Path(out)
-    ours = _check_output_folder(out, force)
+    owned = _check_output_folder(out, force)
     with TorchCheckpoint(path) as ckpt:
         obj = ckpt.obj
         if not isinstance(obj, dict):
@@ -442,7 +442,7 @@ def convert_checkpoint(path: str | os.PathLike, out: str | os.PathLike, *, prese
             atomic_write_json(tmp / "spec.json", spec_meta)
             _write_manifest(tmp, step)
             if final.exists():
-                if final.name not in ours:  # never delete a checkpoint the converter did not write
+                if final.name not in owned:  # never delete a checkpoint the converter did not write
                     raise ConversionError(f"{final}: a checkpoint this converter did not write is in the way; "
                                           f"give another --step or another --out")
                 shutil.rmtree(final)
