@@ -18,6 +18,18 @@ if TYPE_CHECKING:  # torch is imported where it is used, so `import cliport` sta
 
 
 
+def quiet_simulator_import() -> None:
+    """Import PyBullet with the build banner it prints at import silenced (in a worker it would
+    land in the middle of the parent's progress bar). Nothing happens if it is absent."""
+    if "pybullet" in sys.modules:
+        return
+    try:
+        with quiet_native_output():
+            import pybullet  # noqa: F401
+    except ImportError:
+        pass
+
+
 def _strict_loader():
     import yaml
 

@@ -45,6 +45,7 @@ from cliport.data.episode import (
     write_episode,
 )
 from cliport.geometry import BOUNDS, IMAGE_SHAPE, PIXEL_SIZE
+from cliport.io import quiet_simulator_import  # noqa: F401  (also imported from here by the CLI)
 
 __all__ = [
     "GENERATOR_VERSION",
@@ -297,20 +298,6 @@ def exit_with_parent(parent_pid: int) -> None:
     if os.getppid() != parent_pid:
         os._exit(1)
     threading.Thread(target=watch, name="cliport-parent-watch", daemon=True).start()
-
-
-def quiet_simulator_import() -> None:
-    """Import PyBullet with the banner it prints on stderr at import silenced (in a worker it
-    would land in the middle of the parent's progress bar). Nothing happens if it is absent."""
-    if "pybullet" in sys.modules:
-        return
-    from cliport.io import quiet_native_output
-
-    try:
-        with quiet_native_output():
-            import pybullet  # noqa: F401
-    except ImportError:
-        pass
 
 
 def check_task_name(task: str) -> None:

@@ -9,10 +9,9 @@ from __future__ import annotations
 import numpy as np
 
 from cliport import geometry
-from cliport.io import quiet_native_output
+from cliport.io import quiet_simulator_import
 
-with quiet_native_output():  # pybullet's C code prints its build date on import
-    import pybullet  # noqa: F401
+quiet_simulator_import()  # pybullet's C code prints its build date on import
 
 from . import assets
 from .environment import CliportEnv, pixel_action, pose_to_action
