@@ -355,9 +355,8 @@ NO_PRETRAINED_SUFFIX = "-no-pretrained"
 
 
 def run_dir_for(out: Path, row: Row, task: str, demos: int, seed: int, pretrained: bool = True) -> Path:
-    train_task = row.train_task.format(task=task) if row.train_task else task
     label = _slug(row.label) + ("" if pretrained else NO_PRETRAINED_SUFFIX)
-    return out / "runs" / label / f"{train_task}-n{demos}-s{seed}"
+    return out / "runs" / label / f"{train_task_for(row, task)}-n{demos}-s{seed}"
 
 
 def _run_dir(table: Table, out: Path, row: Row, task: str, demos: int, seed: int) -> Path:
@@ -431,24 +430,20 @@ class _PhaseTimer:
         self.path, self._clock = path, time.perf_counter
         self._last = self._clock()
 
-    def read(self) -> dict:
+    def load(self) -> tuple[dict, list[str]]:
+        """(seconds per phase, the machines that ran them) as recorded so far."""
         if not self.path.is_file():
-            return {}
-        return {k: float(v) for k, v in ckpt.read_json(self.path).items() if k != "machines"}
-
-    def machines(self) -> list[str]:
-        if not self.path.is_file():
-            return []
-        return list(ckpt.read_json(self.path).get("machines", []))
+            return {}, []
+        raw = ckpt.read_json(self.path)
+        return {k: float(v) for k, v in raw.items() if k != "machines"}, list(raw.get("machines", []))
 
     def lap(self, phase: str) -> None:
         from cliport.machine import machine_description
 
         now = self._clock()
-        totals = self.read()
+        totals, machines = self.load()
         totals[phase] = totals.get(phase, 0.0) + (now - self._last)
         self._last = now
-        machines = self.machines()
         if (here := machine_description()) not in machines:
             machines.append(here)
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -484,14 +479,14 @@ def finished_record(table: Table, row: Row, task: str, demos: int, seed: int, ou
     val = ckpt.read_json(ev.summary_path(run, task, "val"))
     test = ckpt.read_json(ev.summary_path(run, task, "test"))
     best, selected = int(val["best"]["step"]), int(test["selected"]["step"])
-    timer = _PhaseTimer(run / TIMING_FILE)
+    seconds, machines = _PhaseTimer(run / TIMING_FILE).load()
     return {"row": row.label, "preset": row.preset, "task": task, "demos": demos, "seed": seed,
             "run": str(run.relative_to(out)), "status": "done", "best_step": best,
             "val": float(val["best"]["score"]), "test": float(test["selected"]["score"]),
             "scores": {"val": _episode_scores(run, task, "val", best),
                        "test": _episode_scores(run, task, "test", selected)},
             "val_curve": {str(k): float(v) for k, v in sorted(val.get("scores", {}).items(), key=lambda kv: int(kv[0]))},
-            "seconds": timer.read(), "machines": timer.machines(),
+            "seconds": seconds, "machines": machines,
             "pretrained": row.label not in table.without_pretrained, "renderer": _train_renderer(run)}
 
 
@@ -570,7 +565,9 @@ def run_table(table: Table, out: str | Path, data_dir: str | Path | None = None,
         cells = []
         for row, task, d, seed in every:
             key = (row.label, task, d, seed)
-            rec = records.get(key) or finished_record(table, row, task, d, seed, out)
+            rec = records.get(key)
+            if rec is None and (rec := finished_record(table, row, task, d, seed, out)) is not None:
+                records[key] = rec  # a finished cell is read from its folder once
             cells.append(rec or {"row": row.label, "preset": row.preset, "task": task, "demos": d,
                                  "seed": seed, "status": "not run"})
         write_outputs(table, cells, out)
