@@ -134,7 +134,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tasks", nargs="+", default=list(DEFAULT_TASKS))
     parser.add_argument("--episodes", type=int, default=5)
-    parser.add_argument("--renderer", default="auto", choices=("auto", "egl", "tiny"))
+    parser.add_argument("--renderer", default=None, choices=("tiny", "egl", "auto"),
+                        help="default: the environment's (TinyRenderer, the original's images)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     # PyBullet and its EGL plugin print from C onto stdout: send that to stderr so stdout

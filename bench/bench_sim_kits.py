@@ -93,7 +93,8 @@ def main(argv=None) -> int:
     parser.add_argument("--mode", default=None, help="train, val or test (default: per task, see DEFAULT_TASKS)")
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--seed0", type=int, default=0)
-    parser.add_argument("--renderer", default="auto", choices=("auto", "egl", "tiny"))
+    parser.add_argument("--renderer", default=None, choices=("tiny", "egl", "auto"),
+                        help="default: the environment's (TinyRenderer, the original's images)")
     parser.add_argument("--task-options", default=None, help="JSON object of task options")
     args = parser.parse_args(argv)
     task_options = json.loads(args.task_options) if args.task_options else None

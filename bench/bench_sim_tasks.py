@@ -66,7 +66,8 @@ def main(argv=None) -> int:
     parser.add_argument("--mode", default=None, help="train, val or test (default: test for *-unseen-colors, else train)")
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--seed0", type=int, default=0)
-    parser.add_argument("--renderer", default="auto", choices=("auto", "egl", "tiny"))
+    parser.add_argument("--renderer", default=None, choices=("tiny", "egl", "auto"),
+                        help="default: the environment's (TinyRenderer, the original's images)")
     parser.add_argument("--task-options", default=None, help="JSON object of task options")
     parser.add_argument("--contact-hold", choices=("on", "off"), default=None,
                         help="hold the arm where a descent touches something (default: the environment's)")

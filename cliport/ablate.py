@@ -62,7 +62,7 @@ TOP_KEYS = {"name", "title", "description", "rows", "tasks", "demos", "seeds", "
 ROW_KEYS = {"label", "preset", "overrides", "train_task", "train", "note", "tasks", "paper", "if_no_pretrained"}
 TRAIN_KEYS = {"steps", "batch_size", "save_steps", "amp"}
 EVAL_KEYS = {"val_episodes", "test_episodes", "workers"}
-DATA_KEYS = {"train", "val", "test", "workers"}
+DATA_KEYS = {"train", "val", "test", "workers", "renderer"}
 PAPER_KEYS = {"demos", "scores"}
 
 #: Old scale names -> their current names (the alias is accepted with a note).
@@ -277,6 +277,13 @@ def load_table(path: str | Path, scale: str | None = None) -> Table:
     seeds = node.get("seeds", [0])
     if not all(isinstance(s, int) for s in seeds):
         raise _err(path, "seeds", "expected integers")
+    renderer = data.get("renderer")
+    if renderer is not None:
+        from cliport.envs import RENDERERS
+
+        if renderer not in RENDERERS:
+            raise _err(path, "data.renderer" if scale is None else f"scales.{scale}.data.renderer",
+                       f"expected one of {', '.join(RENDERERS)} (default: tiny, the original's images), got {renderer!r}")
     data.setdefault("train", max(demos))
     data.setdefault("val", ev["val_episodes"])
     data.setdefault("test", ev["test_episodes"])
@@ -390,7 +397,7 @@ def _group_tasks(name: str, split: str) -> list[str]:
 
 
 def _ensure_demos(data_dir: Path, task: str, split: str, n: int, workers: int, parallel: dict | None = None,
-                  progress: bool = True) -> None:
+                  progress: bool = True, renderer: str | None = None) -> None:
     from cliport import data
 
     have = 0
@@ -400,7 +407,9 @@ def _ensure_demos(data_dir: Path, task: str, split: str, n: int, workers: int, p
         have = 0
     if have < n:
         print(f"[demos] {task} {split}: {have} stored, generating up to {n}", flush=True)
-        data.generate(task, split, n, data_dir, workers=workers, progress=progress, **(parallel or {}))
+        options = {"renderer": renderer} if renderer is not None else None
+        data.generate(task, split, n, data_dir, workers=workers, progress=progress, env_options=options,
+                      **(parallel or {}))
 
 
 def _cell_finished(run: Path, task: str) -> bool:
@@ -507,12 +516,14 @@ def run_cell(table: Table, row: Row, task: str, demos: int, seed: int, out: Path
     timing = _PhaseTimer(run / TIMING_FILE)
     if not _cell_finished(run, task):
         workers = int(table.data.get("workers", 1))
+        renderer = table.data.get("renderer")
         for t in _group_tasks(train_task, "train"):
             if available is not None and t not in available:
                 raise RuntimeError(f"task not available: {t!r} (in {train_task!r}) is not a task of this simulator")
-            _ensure_demos(data_dir, t, "train", max(int(table.data["train"]), demos), workers, parallel, progress)
-        _ensure_demos(data_dir, task, "val", int(table.data["val"]), workers, parallel, progress)
-        _ensure_demos(data_dir, task, "test", int(table.data["test"]), workers, parallel, progress)
+            _ensure_demos(data_dir, t, "train", max(int(table.data["train"]), demos), workers, parallel, progress,
+                          renderer)
+        _ensure_demos(data_dir, task, "val", int(table.data["val"]), workers, parallel, progress, renderer)
+        _ensure_demos(data_dir, task, "test", int(table.data["test"]), workers, parallel, progress, renderer)
         settings = {**table.train, **row.train}
         timing.lap("demos")
         tr.train(row.preset, train_task, demos, int(settings["steps"]), run,

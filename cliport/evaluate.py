@@ -68,7 +68,8 @@ def split_seeds(data_dir: str | os.PathLike, task: str, split: str, n: int) -> l
 def dataset_renderer(data_dir: str | os.PathLike, task: str, split: str) -> str:
     """The renderer to evaluate ``task``'s ``split`` with: the one recorded in the manifests of
     its train split (what the policy learned from) and of ``split``. Different recorded
-    renderers are an error; datasets that record none give a loud warning and 'auto'."""
+    renderers are an error; datasets that record none give a loud warning and the default
+    renderer (:func:`cliport.envs.default_renderer`)."""
     import warnings
 
     from cliport import data
@@ -86,7 +87,9 @@ def dataset_renderer(data_dir: str | os.PathLike, task: str, split: str) -> str:
         warnings.warn(f"{task}: the dataset manifests ({', '.join(str(p) for p, _ in found.values()) or 'none'}) record "
                       "no renderer; evaluating with the default one, whose images may differ from the training data's",
                       stacklevel=2)
-        return "auto"
+        from cliport.envs import default_renderer
+
+        return default_renderer()
     return recorded.pop()
 
 

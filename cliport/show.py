@@ -250,7 +250,7 @@ def _reference_tiles(reference: Path, task: str, seed: int) -> list[np.ndarray]:
     return [_tile(f"ORIGINAL {task} {path.stem.split('_')[0]}  (empty {empty:.2f} %)", cmap, hmap)]
 
 
-def gallery_sheet(tasks: list[str] | None = None, seed: int = 1, mode: str = "val", renderer: str = "auto",
+def gallery_sheet(tasks: list[str] | None = None, seed: int = 1, mode: str = "val", renderer: str | None = None,
                   reference: str | Path | None = None, columns: int = 3, progress=None) -> tuple[np.ndarray, list[dict]]:
     """The contact sheet (uint8 [H, W, 3]) and one record per task: the first colour and height
     observation of scene ``seed`` of every task (all registered ids by default), each followed
@@ -327,7 +327,8 @@ def gallery_main(argv: list[str] | None = None) -> int:
     p.add_argument("--tasks", nargs="*", default=None, help="task ids (default: every registered task)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--split", choices=["train", "val", "test"], default="val", help="env mode of the scenes")
-    p.add_argument("--renderer", choices=["auto", "egl", "tiny"], default="auto")
+    p.add_argument("--renderer", choices=["tiny", "egl", "auto"], default=None,
+                   help="default: TinyRenderer, the original benchmark's images ($CLIPORT_RENDERER names another)")
     p.add_argument("--reference", default=None, help="folder of the original's observations, DIR/<task>/seed<N>_obs0.npz")
     p.add_argument("--columns", type=int, default=3)
     args = p.parse_args(argv)

@@ -8,6 +8,11 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 # ... and no Ray usage report is sent from the tests' local Rays.
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+# Environments built without a renderer draw with EGL where it loads (about 5x faster than the
+# default TinyRenderer): scenes, physics and oracles do not depend on the renderer, and the tests
+# about images name the renderer they check. The default itself is tested with the variable
+# removed (test_observations.py, test_learning.py).
+os.environ.setdefault("CLIPORT_RENDERER", "auto")
 
 
 def pytest_collection_modifyitems(items):
@@ -16,6 +21,10 @@ def pytest_collection_modifyitems(items):
     for item in items:
         if "local_ray" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.ray)
+    # The slow tests first (stable within each group): pytest-xdist hands tests out in this
+    # order, so the long ones start on both workers at once instead of one of them ending the
+    # run alone on a long test collected late.
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 
 
 @pytest.fixture(autouse=True, scope="session")

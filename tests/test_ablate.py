@@ -210,6 +210,7 @@ def test_bad_table_files_name_the_field(tmp_path):
         ({**good, "train": {}}, "train.steps: missing"),
         ({**good, "demos": [0]}, "demos: expected positive"),
         ({k: v for k, v in good.items() if k != "tasks"}, "tasks: missing"),
+        ({**good, "data": {"renderer": "opengl"}}, "data.renderer: expected one of auto, egl, tiny"),
     ]
     for i, (node, message) in enumerate(cases):
         path = tmp_path / f"t{i}.yaml"
@@ -332,7 +333,7 @@ def test_runner_goes_through_the_four_phases_and_resumes(tmp_path):
         "tasks": [TASK, "no-such-task"], "demos": [1], "seeds": [0],
         "train": {"steps": 2, "batch_size": 1, "save_steps": [1, 2]},
         "eval": {"val_episodes": 1, "test_episodes": 1},
-        "data": {"train": 1, "val": 1, "test": 1},
+        "data": {"train": 1, "val": 1, "test": 1, "renderer": "tiny"},
         "overrides": TINY_TRANSPORTER,
     }))
     out = tmp_path / "out"
@@ -350,6 +351,8 @@ def test_runner_goes_through_the_four_phases_and_resumes(tmp_path):
 
     for split in ("train", "val", "test"):
         assert len(data.seeds(out / "data", TASK, split)) == 1
+        # the table's renderer, not the test run's CLIPORT_RENDERER
+        assert data.load_manifest(data.dataset_dir(out / "data", TASK, split))["renderer"] == "tiny"
     assert (run / "checkpoints" / "step-0000002").is_dir()
     val = json.loads(ev.summary_path(run, TASK, "val").read_text())
     test = json.loads(ev.summary_path(run, TASK, "test").read_text())
@@ -361,6 +364,7 @@ def test_runner_goes_through_the_four_phases_and_resumes(tmp_path):
     md = (out / "table.md").read_text()
     assert f"| Transporter | {TASK} | 1 | {score:.1f} | [" in md and "| 1 | 1 |" in md
     assert "| Transporter | no-such-task | 1 | failed |" in md and "task not available" in md
+    assert "Renderer of the demos and evaluation scenes: tiny" in md
     rows = list(csv.reader((out / "table.csv").read_text().splitlines()))
     assert rows[2] == ["Transporter", f"{score:.2f}", ""]
     assert (out / "average.png").read_bytes()[:4] == b"\x89PNG"

@@ -114,3 +114,18 @@ def test_data_info_names_its_seed_fields(tmp_path, capsys):
     assert "seeds" not in info and info["n_episodes"] == 4
     manifest = json.loads((folder / "manifest.json").read_text())
     assert (info["first_seed"], info["last_seed"]) == (manifest["seeds"][0], manifest["seeds"][-1])
+
+
+def test_demos_renderer_flag_is_recorded_and_must_agree_with_env_options(tmp_path, capsys):
+    from cliport import data
+    from cliport.data.cli import demos_main
+
+    task = "place-red-in-green"
+    assert demos_main(["--task", task, "--split", "val", "--episodes", "1", "--data", str(tmp_path),
+                       "--renderer", "tiny", "--no-progress"]) == 0
+    assert data.load_manifest(data.dataset_dir(tmp_path, task, "val"))["renderer"] == "tiny"
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        demos_main(["--task", task, "--split", "val", "--episodes", "1", "--data", str(tmp_path),
+                    "--renderer", "egl", "--env-option", "renderer=tiny"])
+    assert "--renderer egl and --env-option renderer=tiny disagree" in capsys.readouterr().err

@@ -234,7 +234,7 @@ def test_unknown_renderer_makes_eval_warn_not_fail(source, tmp_path):
     out = tmp_path / "data"
     convert_original_dataset(source, out)
     with pytest.warns(UserWarning, match="record no renderer"):
-        assert evaluate.dataset_renderer(out, TASK, "train") == "auto"
+        assert evaluate.dataset_renderer(out, TASK, "train") == os.environ.get("CLIPORT_RENDERER", "tiny")
 
 
 class _RunsCode:

@@ -38,7 +38,7 @@ class _FlippedRotation:
         return action
 
 
-def test_one_demo_is_learned_and_its_scene_solved(tmp_path):
+def test_one_demo_is_learned_and_its_scene_solved(tmp_path, monkeypatch):
     import torch
 
     import cliport
@@ -48,8 +48,10 @@ def test_one_demo_is_learned_and_its_scene_solved(tmp_path):
     from cliport.train import train
 
     torch.set_num_threads(1)
+    monkeypatch.delenv("CLIPORT_RENDERER", raising=False)  # the default renderer, end to end
     root = tmp_path / "data"
     data.generate(TASK, "train", 1, root, workers=1, progress=False)
+    assert data.load_manifest(data.dataset_dir(root, TASK, "train"))["renderer"] == "tiny"
     (seed,) = data.seeds(root, TASK, "train")
     episode = data.read_episode_by_seed(root, TASK, "train", seed)
     label_rotation = float(episode.place_theta[0] - episode.pick_theta[0])

@@ -234,7 +234,7 @@ def _manifest(root, task, split, renderer):
     (folder / "manifest.json").write_text(json.dumps(m))
 
 
-def test_evaluation_uses_the_datasets_renderer_and_refuses_mixed_ones(tmp_path):
+def test_evaluation_uses_the_datasets_renderer_and_refuses_mixed_ones(tmp_path, monkeypatch):
     from cliport import evaluate
 
     task = "align-rope"
@@ -245,8 +245,9 @@ def test_evaluation_uses_the_datasets_renderer_and_refuses_mixed_ones(tmp_path):
     with pytest.raises(ValueError, match="different renderers"):
         evaluate.dataset_renderer(tmp_path, task, "test")
     _manifest(tmp_path, "other", "val", None)
+    monkeypatch.delenv("CLIPORT_RENDERER", raising=False)
     with pytest.warns(UserWarning, match="record no renderer"):
-        assert evaluate.dataset_renderer(tmp_path, "other", "val") == "auto"
+        assert evaluate.dataset_renderer(tmp_path, "other", "val") == "tiny"  # the default renderer
 
 
 # -- one mesh file at several scales ------------------------------------------------------------
@@ -401,3 +402,80 @@ def test_the_robot_casts_its_shadow_where_the_originals_falls(renderer):
                 f"covering {covered:.2f} of it")
     finally:
         env.close()
+
+
+#: Variants the default renderer is checked on (bench/bench_renderers.py prints every task): one
+#: per family whose colours the EGL plugin shaded furthest from TinyRenderer's (separating-piles
+#: objects 20.4/255 apart, towers-of-hanoi 19.7, block-insertion 17.0, packing-boxes-pairs 12.9).
+DEFAULT_RENDERER_TASKS = ["separating-piles-seen-colors", "towers-of-hanoi-seq-seen-colors", "block-insertion"]
+
+
+@pytest.mark.parametrize("task", DEFAULT_RENDERER_TASKS)
+def test_the_default_images_are_the_original_benchmarks(task, monkeypatch):
+    # The original's images came from TinyRenderer. Built without a renderer, an environment
+    # must show what TinyRenderer shows: mean colour difference <= 3/255 on object cells and
+    # <= 2/255 on table cells, and the separating-piles target square recognisable (its
+    # near-colour count within 25 % of TinyRenderer's; EGL showed 65 cells against 289).
+    from cliport.envs import renderers as rc
+
+    monkeypatch.delenv("CLIPORT_RENDERER", raising=False)
+    for seed in (1, 2, 3):
+        env = make(task, mode="val")
+        try:
+            obs, info = env.reset(seed=seed)
+        finally:
+            env.close()
+        env = make(task, mode="val", renderer="tiny")
+        try:
+            ref, _ = env.reset(seed=seed)
+        finally:
+            env.close()
+        d = rc.colour_difference(obs, ref)
+        assert d["object"] <= 3.0 and d["table"] <= 2.0, (task, seed, info["renderer"], d)
+        if task.startswith("separating-piles"):
+            ours, theirs = rc.target_square_pixels(obs, info["lang_goal"]), rc.target_square_pixels(ref, info["lang_goal"])
+            assert abs(ours - theirs) <= 0.25 * theirs, (seed, ours, theirs)
+
+
+def test_the_default_renderer_is_tinyrenderer_unless_named(monkeypatch):
+    from cliport import envs
+
+    monkeypatch.delenv("CLIPORT_RENDERER", raising=False)
+    assert envs.default_renderer() == "tiny"
+    env = make("place-red-in-green", mode="val")
+    try:
+        assert env.renderer == "tiny" and env.reset(seed=1)[1]["renderer"] == "tiny"
+    finally:
+        env.close()
+    monkeypatch.setenv("CLIPORT_RENDERER", "tiny")
+    assert envs.default_renderer() == "tiny"
+    monkeypatch.setenv("CLIPORT_RENDERER", "opengl")
+    with pytest.raises(ValueError, match="CLIPORT_RENDERER='opengl'"):
+        make("place-red-in-green")
+    # an explicit renderer wins over the variable
+    env = make("place-red-in-green", renderer="tiny")
+    try:
+        assert env.renderer == "tiny"
+    finally:
+        env.close()
+
+
+def test_egl_ignores_every_lighting_option_but_the_direction():
+    # Why the default is TinyRenderer and not EGL matched to it: under EGL no lighting option of
+    # getCameraImage but the light direction changes a pixel, so its shading cannot be brought
+    # to TinyRenderer's (bench/bench_renderers.py --lighting --light-sweep: the best light
+    # direction on a grid leaves 9.5/255 on put-block-in-bowl's objects and 15.5 on hanoi's).
+    from cliport.envs import renderers as rc
+
+    changes = {}
+    for r in RENDERERS:
+        env = make("put-block-in-bowl-seen-colors", mode="val", renderer=r)
+        try:
+            env.reset(seed=1)
+            changes[r] = rc.lighting_sensitivity(env)
+        finally:
+            env.close()
+    if "egl" in changes:
+        assert changes["egl"]["lightDirection"] > 5.0, changes["egl"]
+        assert all(v == 0.0 for k, v in changes["egl"].items() if k != "lightDirection"), changes["egl"]
+    assert all(v > 1.0 for v in changes["tiny"].values()), changes["tiny"]

@@ -36,6 +36,9 @@ def demos_main(argv: list[str]) -> int:
     parser.add_argument("--cameras", action="store_true", help="also store the raw camera images")
     parser.add_argument("--max-consecutive-failures", type=int, default=50)
     parser.add_argument("--max-failures", type=int, default=None, help="default max(100, 2*N)")
+    parser.add_argument("--renderer", choices=("tiny", "egl", "auto"), default=None,
+                        help="default: TinyRenderer, the original benchmark's images ($CLIPORT_RENDERER names another); "
+                             "egl renders about 5x faster with other shading (docs/deviations.md); recorded in the manifest")
     parser.add_argument("--env-option", action="append", default=[], type=_parse_option, metavar="KEY=VALUE",
                         help="extra keyword for cliport.envs.make (VALUE parsed as JSON when it can be)")
     parser.add_argument("--env-factory", default=None, metavar="MODULE:FUNCTION",
@@ -49,6 +52,12 @@ def demos_main(argv: list[str]) -> int:
     from cliport.data.demos import GenerationError, generate
     from cliport.errors import CliportError
 
+    env_options = dict(args.env_option)
+    if args.renderer is not None:
+        if "renderer" in env_options and env_options["renderer"] != args.renderer:
+            parser.error(f"--renderer {args.renderer} and --env-option renderer={env_options['renderer']} disagree")
+        env_options["renderer"] = args.renderer
+
     try:
         rep = generate(
             args.task,
@@ -57,7 +66,7 @@ def demos_main(argv: list[str]) -> int:
             args.data,
             workers=args.workers,
             cameras=args.cameras,
-            env_options=dict(args.env_option),
+            env_options=env_options,
             env_factory=args.env_factory,
             max_consecutive_failures=args.max_consecutive_failures,
             max_failures=args.max_failures,

@@ -14,19 +14,19 @@ from cliport.io import quiet_simulator_import
 quiet_simulator_import()  # pybullet's C code prints its build date on import
 
 from . import assets
-from .environment import CliportEnv, pixel_action, pose_to_action
+from .environment import DEFAULT_RENDERER, RENDERERS, CliportEnv, default_renderer, pixel_action, pose_to_action
 from .task import ALL_COLORS, COLORS, EVAL_COLORS, TRAIN_COLORS, Goal, SceneError, Task, split_colors
 from .tasks import get_task, list_tasks, register
 
 __all__ = [
     "make", "policy_input", "list_tasks", "get_task", "register", "CliportEnv", "Task", "Goal", "SceneError",
-    "assets", "pixel_action", "pose_to_action", "COLORS", "TRAIN_COLORS", "EVAL_COLORS", "ALL_COLORS", "split_colors",
+    "assets", "pixel_action", "pose_to_action", "RENDERERS", "DEFAULT_RENDERER", "default_renderer", "COLORS", "TRAIN_COLORS", "EVAL_COLORS", "ALL_COLORS", "split_colors",
 ]
 
 
 def make(task_id: str, mode: str = "train", **options) -> CliportEnv:
     """The environment of task ``task_id`` in ``mode`` ('train', 'val' or 'test'); ``options``
-    go to ``CliportEnv`` (e.g. ``renderer="tiny"``, ``record_cameras=True``, ``hz=240``,
+    go to ``CliportEnv`` (e.g. ``renderer="egl"`` for speed, ``record_cameras=True``, ``hz=240``,
     ``task_options={...}``)."""
     return CliportEnv(task_id, mode, **options)
 

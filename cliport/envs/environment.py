@@ -35,6 +35,24 @@ POSITION_HIGH = np.array([BOUNDS[0, 1], BOUNDS[1, 1], BOUNDS[2, 1]], dtype=np.fl
 ACTION_LOW = np.append(POSITION_LOW, -YAW_LIMIT).astype(np.float32)
 ACTION_HIGH = np.append(POSITION_HIGH, YAW_LIMIT).astype(np.float32)
 RENDERERS = ("auto", "egl", "tiny")
+#: The renderer when none is named: TinyRenderer, whose images are the original benchmark's (the
+#: original asked for the hardware renderer without loading the EGL plugin, so PyBullet drew
+#: with TinyRenderer). EGL is about 5x faster but shades objects differently, and none of its
+#: lighting options but the light direction changes its images (bench/bench_renderers.py,
+#: docs/deviations.md "Renderer"), so it is a speed option a user names.
+DEFAULT_RENDERER = "tiny"
+#: Environment variable that names the renderer for environments built without one (e.g. a
+#: whole test run or a cluster job on EGL); an explicit ``renderer`` argument wins over it.
+RENDERER_VARIABLE = "CLIPORT_RENDERER"
+
+
+def default_renderer() -> str:
+    """The renderer of an environment built without one: ``$CLIPORT_RENDERER`` when it is set,
+    else :data:`DEFAULT_RENDERER` ('tiny', the original benchmark's images)."""
+    choice = os.environ.get(RENDERER_VARIABLE, "").strip() or DEFAULT_RENDERER
+    if choice not in RENDERERS:
+        raise ValueError(f"environment variable {RENDERER_VARIABLE}={choice!r}: must be one of {RENDERERS}")
+    return choice
 
 # The EGL plugin keeps process-wide state: disconnecting one client that loaded it breaks
 # rendering in every other such client. A closed environment's client is therefore emptied
@@ -100,7 +118,10 @@ ORIGINAL_PHYSICS: dict[str, Any] = {"contact_hold": False, "tool_mount": "constr
 class CliportEnv(gym.Env):
     """Language-conditioned tabletop pick-and-place (see the module docstring).
 
-    Options: ``renderer`` 'auto' (EGL when it loads, else TinyRenderer), 'egl' or 'tiny';
+    Options: ``renderer`` 'tiny' (TinyRenderer: the original benchmark's images), 'egl' (the
+    EGL plugin: about 5x faster, other shading) or 'auto' (EGL when it loads, else
+    TinyRenderer); ``None`` (the default) takes :func:`default_renderer` ('tiny' unless
+    ``$CLIPORT_RENDERER`` names another);
     ``record_cameras`` puts the raw camera images in ``info["cameras"]``; ``hz`` overrides the
     task's physics rate; ``settle_steps`` caps the steps waiting for objects to come to rest
     after an action; ``max_reset_attempts`` bounds scene rebuilds; ``task_options`` are passed
@@ -119,13 +140,14 @@ class CliportEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
 
     def __init__(self, task: str | type[Task], mode: str = "train", *, render_mode: str | None = "rgb_array",
-                 renderer: str = "auto", record_cameras: bool = False, hz: int | None = None,
+                 renderer: str | None = None, record_cameras: bool = False, hz: int | None = None,
                  settle_steps: int = 2400, max_reset_attempts: int = 10, task_options: dict | None = None,
                  contact_hold: bool | None = None, tool_mount: str | None = None):
         from .tasks import get_task
 
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be 'rgb_array' or None, got {render_mode!r}")
+        renderer = default_renderer() if renderer is None else renderer
         if renderer not in RENDERERS:
             raise ValueError(f"renderer must be one of {RENDERERS}, got {renderer!r}")
         if contact_hold is not None and not isinstance(contact_hold, (bool, np.bool_)):
