@@ -63,7 +63,7 @@ class CheckpointError(CliportError, RuntimeError):
 # ----------------------------------------------------------------------------- atomic files
 
 from cliport.io import atomic_write_bytes, atomic_write_json, fsync_dir as _fsync_dir  # noqa: E402, F401  (shared helpers)
-from cliport.io import file_sha256, read_json as _read_json  # noqa: E402
+from cliport.io import file_record_mismatch, file_sha256, read_json as _read_json  # noqa: E402
 
 
 def read_json(path: str | os.PathLike) -> Any:
@@ -201,14 +201,14 @@ def verify(folder: str | os.PathLike, only: tuple[str, ...] | list[str] | None =
         files = {n: files[n] for n in only}
     for name, info in files.items():
         path = folder / name
-        if not path.is_file():
+        if not (isinstance(info, dict) and isinstance(info.get("size"), int) and isinstance(info.get("sha256"), str)):
+            raise CheckpointError(f"{folder / 'manifest.json'}: entry 'files.{name}' needs an integer 'size' and a "
+                                  "'sha256'")
+        problem = file_record_mismatch(path, info, "the manifest")
+        if problem == "missing":
             raise CheckpointError(f"{path}: file listed in the manifest is missing")
-        size = path.stat().st_size
-        if size != info.get("size"):
-            raise CheckpointError(
-                f"{path}: damaged checkpoint file (size {size} bytes, manifest says {info.get('size')})")
-        if file_sha256(path) != info.get("sha256"):
-            raise CheckpointError(f"{path}: damaged checkpoint file (SHA-256 does not match the manifest)")
+        if problem is not None:
+            raise CheckpointError(f"{path}: damaged checkpoint file ({problem})")
     return manifest
 
 

@@ -180,6 +180,23 @@ def file_sha256(path: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
+def file_record_mismatch(path: str | os.PathLike, record: dict, source: str = "the record") -> str | None:
+    """How the file at ``path`` differs from its ``record`` (``{"size", "sha256"}``, as
+    :func:`atomic_write_bytes` and the manifests keep them; a record without a size is checked
+    on its hash only), in words that name ``source`` (where the record is kept): ``"missing"``,
+    ``"size N bytes, SOURCE says M"``, ``"SHA-256 does not match SOURCE"``, or ``None`` when it
+    matches. Callers raise their own errors with it."""
+    path = Path(path)
+    if not path.is_file():
+        return "missing"
+    size = path.stat().st_size
+    if record.get("size") is not None and size != record["size"]:
+        return f"size {size} bytes, {source} says {record['size']}"
+    if file_sha256(path) != record.get("sha256"):
+        return f"SHA-256 does not match {source}"
+    return None
+
+
 @contextlib.contextmanager
 def quiet_native_output(fds: tuple[int, ...] = (1, 2)):
     """Send what native code prints to the file descriptors ``fds`` (stdout and stderr) to the

@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 
 from cliport._version import __version__
 from cliport.build import create_policy
-from cliport.io import atomic_save_tensors, atomic_write_json, file_sha256, read_json
+from cliport.io import atomic_save_tensors, atomic_write_json, file_record_mismatch, read_json
 from cliport.specs import apply_overrides
 
 if TYPE_CHECKING:  # torch is imported where it is used, so `import cliport` stays light
@@ -63,13 +63,11 @@ def check_weights_file(directory: str | os.PathLike, meta: dict) -> None:
     if expected is None:
         return
     record, source = expected
-    if not path.is_file():
+    problem = file_record_mismatch(path, record, source.name)
+    if problem == "missing":
         raise FileNotFoundError(f"{path}: weights file not found")
-    size = path.stat().st_size
-    if record.get("size") is not None and size != record["size"]:
-        raise ValueError(f"{path}: damaged weights file (size {size} bytes, {source.name} says {record['size']})")
-    if file_sha256(path) != record["sha256"]:
-        raise ValueError(f"{path}: damaged weights file (SHA-256 does not match the one in {source.name})")
+    if problem is not None:
+        raise ValueError(f"{path}: damaged weights file ({problem})")
 
 
 def load_state(path: str | os.PathLike, device: "str | torch.device" = "cpu") -> "dict[str, torch.Tensor]":

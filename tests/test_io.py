@@ -48,7 +48,7 @@ def test_weights_are_checked_against_the_recorded_checksum(tmp_path):
     with pytest.raises(ValueError, match=r"model/weights.safetensors: damaged weights file \(SHA-256 .* spec.json\)"):
         saving.check_weights_file(folder, {"spec": {}, "weights": record})
     io.atomic_write_json(folder / "manifest.json", {"files": {saving.WEIGHTS_FILE: record}})
-    with pytest.raises(ValueError, match=r"SHA-256 does not match the one in manifest.json"):
+    with pytest.raises(ValueError, match=r"SHA-256 does not match manifest.json"):
         saving.check_weights_file(folder, {"spec": {}})
     weights.write_bytes(bytes(raw[:-3]))
     with pytest.raises(ValueError, match=r"size 16381 bytes, manifest.json says 16384"):
@@ -139,3 +139,34 @@ def test_the_modules_under_the_package_root_never_import_it_back():
                 todo.append(f"cliport.{attr}")
     assert {"cliport.build", "cliport.saving", "cliport.io", "cliport.registry", "cliport.specs"} <= seen
     assert back == []
+
+
+def test_one_file_record_check_behind_checkpoints_and_saved_policies(tmp_path):
+    from cliport import checkpoint as ckpt
+
+    path = tmp_path / "a.bin"
+    path.write_bytes(b"x" * 100)
+    record = {"size": 100, "sha256": io.file_sha256(path)}
+    assert io.file_record_mismatch(path, record) is None
+    assert io.file_record_mismatch(tmp_path / "b.bin", record) == "missing"
+    assert io.file_record_mismatch(path, {**record, "size": 99}, "x.json") == "size 100 bytes, x.json says 99"
+    assert io.file_record_mismatch(path, {"sha256": "0" * 64}, "x.json") == "SHA-256 does not match x.json"
+    # A checkpoint folder's manifest goes through the same check, with its own words.
+    folder = tmp_path / "step-0000001"
+    folder.mkdir()
+    (folder / "weights.safetensors").write_bytes(b"w" * 64)
+    io.atomic_write_json(folder / "manifest.json", {"files": ckpt.file_records(folder)})
+    ckpt.verify(folder)
+    (folder / "weights.safetensors").write_bytes(b"w" * 63)
+    with pytest.raises(ckpt.CheckpointError, match=r"weights.safetensors: damaged checkpoint file "
+                                                   r"\(size 63 bytes, the manifest says 64\)"):
+        ckpt.verify(folder)
+    (folder / "weights.safetensors").write_bytes(b"v" * 64)
+    with pytest.raises(ckpt.CheckpointError, match=r"SHA-256 does not match the manifest"):
+        ckpt.verify(folder)
+    (folder / "weights.safetensors").unlink()
+    with pytest.raises(ckpt.CheckpointError, match="file listed in the manifest is missing"):
+        ckpt.verify(folder)
+    io.atomic_write_json(folder / "manifest.json", {"files": {"weights.safetensors": {"sha256": "0" * 64}}})
+    with pytest.raises(ckpt.CheckpointError, match=r"entry 'files.weights.safetensors' needs an integer 'size'"):
+        ckpt.verify(folder)
