@@ -23,7 +23,7 @@ from cliport.registry import TEXT_ENCODERS, Range
 
 from .hf_tokens import TransformersText
 from .shared import (
-    hf_cache_dir,
+    hub_download_failed,
     FrozenHolder,
     LRUCache,
     Ref,
@@ -31,7 +31,6 @@ from .shared import (
     seeded_init,
     shared_model,
     source_id,
-    spec_option_path,
 )
 
 __all__ = ["DistilBert", "load_distilbert", "load_bert_tokenizer"]
@@ -52,14 +51,10 @@ def _transformers():
 
 
 def _missing(what: str, name: str, option: str, err: Exception, example: str) -> WeightsNotFoundError:
-    return WeightsNotFoundError(
-        f"DistilBERT {what} {name!r} is not available: transformers looks for it in the Hugging Face hub cache "
-        f"({hf_cache_dir()}) and could not download it ({str(err).splitlines()[0] if str(err) else type(err).__name__}). "
-        f"Download it once with network access (python -c \"import transformers; {example}('{name}')\"), "
-        f"or set the spec option '{spec_option_path(option)}' to a local "
-        + ("directory written by save_pretrained." if option == "weights" else
-           "directory written by save_pretrained or a vocab.txt file.")
-    )
+    return hub_download_failed(
+        f"DistilBERT {what} {name!r}", "transformers", err, f"import transformers; {example}('{name}')", option,
+        "a local directory written by save_pretrained." if option == "weights" else
+        "a local directory written by save_pretrained or a vocab.txt file.")
 
 
 def load_distilbert(weights: str | None, *, seeded: bool = False) -> nn.Module:

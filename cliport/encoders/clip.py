@@ -23,13 +23,12 @@ from cliport.registry import TEXT_ENCODERS, VISION_ENCODERS, SpecError, join_pat
 from .backbone import check_rgb
 from .clip_tokens import ClipStyleText
 from .shared import (
-    hf_cache_dir,
+    hub_download_failed,
     PRECISION_DTYPES,
     FrozenHolder,
     LRUCache,
     Ref,
     SharedModel,
-    WeightsNotFoundError,
     cached_rows,
     check_texts,
     seeded_init,
@@ -112,13 +111,10 @@ def load_clip(weights: str | None, *, seeded: bool = False) -> nn.Module:
         try:
             model = _create(weights)
         except (RuntimeError, OSError) as err:
-            raise WeightsNotFoundError(
-                f"CLIP {CLIP_MODEL_NAME} weights {weights!r} are not available: open_clip looks for them in the "
-                f"Hugging Face hub cache ({hf_cache_dir()}) and could not download them ({err}). Download them once "
-                f"with network access (python -c \"import open_clip; open_clip.create_model('{CLIP_MODEL_NAME}', "
-                f"pretrained='{weights}')\"), or set the spec option '{spec_option_path('weights')}' to a local file: "
-                f"a CLIP state dict (.safetensors, .pt, .bin) or OpenAI's TorchScript RN50.pt."
-            ) from None
+            raise hub_download_failed(
+                f"CLIP {CLIP_MODEL_NAME} weights {weights!r}", "open_clip", err,
+                f"import open_clip; open_clip.create_model('{CLIP_MODEL_NAME}', pretrained='{weights}')", "weights",
+                "a local file: a CLIP state dict (.safetensors, .pt, .bin) or OpenAI's TorchScript RN50.pt.") from None
     else:
         raise FileNotFoundError(
             f"{spec_option_path('weights')}: {weights!r} is neither an open_clip pretrained tag for "

@@ -28,7 +28,7 @@ from cliport.registry import TEXT_ENCODERS, Range, SpecError, join_path
 from .backbone import report_once
 from .hf_tokens import TransformersText
 from .shared import (
-    hf_cache_dir,
+    hub_download_failed,
     FrozenHolder,
     LRUCache,
     Ref,
@@ -36,7 +36,6 @@ from .shared import (
     seeded_init,
     shared_model,
     source_id,
-    spec_option_path,
 )
 
 __all__ = ["HFText", "load_hf_text", "load_hf_tokenizer"]
@@ -54,15 +53,11 @@ def _transformers():
 
 
 def _offline_error(what: str, name: str, option: str, err: Exception, example: str) -> WeightsNotFoundError:
-    first = str(err).splitlines()[0] if str(err) else type(err).__name__
-    return WeightsNotFoundError(
-        f"Hugging Face {what} {name!r} is not available: transformers looks for it in the hub cache ({hf_cache_dir()}) "
-        f"and could not download it ({first}). Download it once with network access "
-        f"(python -c \"import transformers; {example}('{name}')\"), or set the spec option "
-        f"'{spec_option_path(option)}' to a local directory written by save_pretrained"
+    return hub_download_failed(
+        f"Hugging Face {what} {name!r}", "transformers", err, f"import transformers; {example}('{name}')", option,
+        "a local directory written by save_pretrained"
         + ("; or give 'config' with a 'model_type' to build a random architecture with no file." if what == "config"
-           else ".")
-    )
+           else "."))
 
 
 def load_hf_config(model: str, overrides: dict | None):

@@ -28,6 +28,7 @@ from .backbone import PyramidEncoder, check_model_name, meta_build, quiet_logger
 from .clip import CLIP_MODEL_NAME, clip_convert, load_clip
 from .clip_tokens import ClipStyleText
 from .shared import (
+    hub_download_failed,
     hf_cache_dir,
     FrozenHolder,
     LRUCache,
@@ -83,13 +84,10 @@ def load_open_clip(model: str, weights: str | None, *, seeded: bool = False) -> 
         try:
             net = _create(model, weights)
         except (RuntimeError, OSError) as err:
-            raise WeightsNotFoundError(
-                f"open_clip {model} weights {weights!r} are not available: open_clip looks for them in the Hugging "
-                f"Face hub cache ({hf_cache_dir()}) and could not download them ({str(err).splitlines()[0]}). "
-                f"Download them once with network access (python -c \"import open_clip; open_clip.create_model("
-                f"'{model}', pretrained='{weights}')\"), or set the spec option '{spec_option_path('weights')}' to a "
-                f"local checkpoint file, or to null for random initialisation."
-            ) from None
+            raise hub_download_failed(
+                f"open_clip {model} weights {weights!r}", "open_clip", err,
+                f"import open_clip; open_clip.create_model('{model}', pretrained='{weights}')", "weights",
+                "a local checkpoint file, or to null for random initialisation.") from None
     else:
         raise FileNotFoundError(
             f"{spec_option_path('weights')}: {weights!r} is neither an open_clip pretrained tag for {model} "

@@ -351,6 +351,21 @@ def spec_option_path(option: str) -> str:
     return join_path(current_path(), option)
 
 
+def hub_download_failed(subject: str, library: str, err: Exception, download: str, option: str,
+                        alternative: str) -> WeightsNotFoundError:
+    """The error for named weights (or a tokenizer, a config) that are neither in the Hugging
+    Face hub cache nor downloadable: ``subject`` (e.g. "DistilBERT model 'distilbert-base-uncased'")
+    was looked for by ``library`` in the cache folder and could not be downloaded (the first
+    line of ``err``); the message gives the one-line ``download`` command to run with network
+    access and the spec option (``option``, as a dotted path) to point at ``alternative``."""
+    first = str(err).splitlines()[0] if str(err) else type(err).__name__
+    return WeightsNotFoundError(
+        f"{subject} is not available: {library} looks for it in the Hugging Face hub cache ({hf_cache_dir()}) "
+        f"and could not download it ({first}). Download it once with network access (python -c \"{download}\"), "
+        f"or set the spec option '{spec_option_path(option)}' to {alternative}"
+    )
+
+
 def cached_rows(cache: LRUCache, texts: list[str], encode_batch: Callable[[list[str]], list[tuple]],
                 chunk: int = 64) -> list[tuple]:
     """Per-string results for ``texts``, encoding only the strings ``cache`` lacks (each distinct
