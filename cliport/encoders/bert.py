@@ -13,7 +13,6 @@ a local directory, or a ``vocab.txt`` file. transformers is optional: ``pip inst
 from __future__ import annotations
 
 import os
-import threading
 from typing import Annotated
 
 import torch
@@ -23,6 +22,7 @@ from cliport.registry import TEXT_ENCODERS, Range
 
 from .hf_tokens import TransformersText
 from .shared import (
+    OncePerProcess,
     hub_download_failed,
     FrozenHolder,
     LRUCache,
@@ -36,8 +36,7 @@ from .shared import (
 __all__ = ["DistilBert", "load_distilbert", "load_bert_tokenizer"]
 
 _FAMILY = "transformers:distilbert"
-_tokenizers: dict[tuple, object] = {}
-_tokenizers_lock = threading.Lock()
+_tokenizers = OncePerProcess()
 
 
 def _transformers():
@@ -87,10 +86,8 @@ def load_bert_tokenizer(tokenizer: str):
     """A DistilBERT tokenizer from a hub name, a local directory or a ``vocab.txt`` file (one
     copy per source per process)."""
     tf = _transformers()
-    key = source_id(tokenizer)
-    with _tokenizers_lock:
-        if key in _tokenizers:
-            return _tokenizers[key]
+
+    def build():
         if os.path.isfile(tokenizer):
             tok = tf.DistilBertTokenizer(tokenizer, do_lower_case=True)  # positional: vocab_file (v4) or vocab (v5)
             if not _has_vocabulary(tok):
@@ -111,8 +108,9 @@ def load_bert_tokenizer(tokenizer: str):
             except OSError as err:
                 raise _missing("tokenizer", tokenizer, "tokenizer", err,
                                "transformers.DistilBertTokenizer.from_pretrained") from None
-        _tokenizers[key] = tok
         return tok
+
+    return _tokenizers.get(source_id(tokenizer), build)
 
 
 @TEXT_ENCODERS.register("distilbert")

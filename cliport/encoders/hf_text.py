@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import json
 import os
-import threading
 from typing import Annotated, Literal
 
 import torch
@@ -28,6 +27,7 @@ from cliport.registry import TEXT_ENCODERS, Range, SpecError, join_path
 from .backbone import report_once
 from .hf_tokens import TransformersText
 from .shared import (
+    OncePerProcess,
     hub_download_failed,
     FrozenHolder,
     LRUCache,
@@ -40,8 +40,7 @@ from .shared import (
 
 __all__ = ["HFText", "load_hf_text", "load_hf_tokenizer"]
 
-_lock = threading.Lock()
-_tokenizers: dict[tuple, object] = {}
+_tokenizers = OncePerProcess()
 
 
 def _transformers():
@@ -107,22 +106,19 @@ def load_hf_text(model: str, weights: str | None, config: dict | None, *, seeded
 def load_hf_tokenizer(source: str):
     """A tokenizer from a hub name, a local directory or a ``vocab.txt`` file (one per source per process)."""
     tf = _transformers()
-    key = source_id(source)
-    with _lock:
-        if key in _tokenizers:
-            return _tokenizers[key]
+
+    def build():
         if os.path.isfile(source):
-            tok = tf.BertTokenizer(source, do_lower_case=True)
-        else:
-            try:
-                tok = tf.AutoTokenizer.from_pretrained(source)
-            except (OSError, ValueError) as err:
-                if os.path.isdir(source):
-                    raise ValueError(f"{source}: cannot load a tokenizer from this directory: {err}") from err
-                raise _offline_error("tokenizer", source, "tokenizer", err,
-                                     "transformers.AutoTokenizer.from_pretrained") from None
-        _tokenizers[key] = tok
-        return tok
+            return tf.BertTokenizer(source, do_lower_case=True)
+        try:
+            return tf.AutoTokenizer.from_pretrained(source)
+        except (OSError, ValueError) as err:
+            if os.path.isdir(source):
+                raise ValueError(f"{source}: cannot load a tokenizer from this directory: {err}") from err
+            raise _offline_error("tokenizer", source, "tokenizer", err,
+                                 "transformers.AutoTokenizer.from_pretrained") from None
+
+    return _tokenizers.get(source_id(source), build)
 
 
 def _validate(resolved: dict, path: str) -> None:

@@ -28,6 +28,7 @@ from .backbone import PyramidEncoder, check_model_name, meta_build, quiet_logger
 from .clip import CLIP_MODEL_NAME, clip_convert, load_clip
 from .clip_tokens import ClipStyleText
 from .shared import (
+    OncePerProcess,
     hub_download_failed,
     hf_cache_dir,
     FrozenHolder,
@@ -305,25 +306,26 @@ class _TextOnly(nn.Module):
         self.model = model
 
 
-_tokenizers: dict[str, object] = {}
+_tokenizers = OncePerProcess()
 
 
 def open_clip_tokenizer(model: str):
     """open_clip's tokenizer for ``model`` (one per process); a clear error when it must be
     downloaded (SigLIP's Hugging Face tokenizers) and cannot be."""
-    if model not in _tokenizers:
+    def build():
         import open_clip
 
         try:
             with quiet_logger("open_clip"):
-                _tokenizers[model] = open_clip.get_tokenizer(model)
+                return open_clip.get_tokenizer(model)
         except (OSError, ValueError, RuntimeError) as err:
             raise WeightsNotFoundError(
                 f"the tokenizer of open_clip {model} is not available: it comes from the Hugging Face hub "
                 f"(cache {hf_cache_dir()}) and could not be loaded ({str(err).splitlines()[0]}). Download it once "
                 f"with network access (python -c \"import open_clip; open_clip.get_tokenizer('{model}')\")."
             ) from None
-    return _tokenizers[model]
+
+    return _tokenizers.get(model, build)
 
 
 @TEXT_ENCODERS.register("open_clip_text")

@@ -114,6 +114,25 @@ def seeded_init(build: Callable[[], nn.Module], seed: int = RANDOM_INIT_SEED) ->
         return build()
 
 
+class OncePerProcess:
+    """Objects built once per key in a process and shared after (tokenizers): ``get(key,
+    build)`` returns the stored object, calling ``build()`` under the lock the first time."""
+
+    def __init__(self):
+        self._items: dict = {}
+        self._lock = threading.Lock()
+
+    def get(self, key, build: Callable[[], object]):
+        with self._lock:
+            if key not in self._items:
+                self._items[key] = build()
+            return self._items[key]
+
+    def __contains__(self, key) -> bool:
+        with self._lock:
+            return key in self._items
+
+
 class LRUCache:
     """A bounded least-recently-used mapping (thread-safe). ``misses`` counts insertions."""
 
