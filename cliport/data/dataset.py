@@ -27,7 +27,7 @@ from cliport.data.augment import AugmentConfig, sample_transform, warp_array
 from cliport.data.cache import EpisodeCache
 from cliport.data.episode import Episode, EpisodeError, read_episode
 from cliport.data.manifest import load_manifest
-from cliport.geometry import IMAGE_SHAPE, policy_image
+from cliport.geometry import IMAGE_SHAPE
 
 __all__ = ["DemoDataset", "collate_batch", "make_loader", "sample_from_episode", "sample_rng", "DEFAULT_CACHE_BYTES",
            "TASK_COMPLETED"]
@@ -42,11 +42,6 @@ def sample_rng(seed: int, epoch: int, index: int) -> np.random.Generator:
     the datasets and of the trainer (whose pass is its step, and whose index is the sample's
     position in the step's global batch)."""
     return np.random.default_rng([int(seed), int(epoch), int(index)])
-
-
-def _image_array(ep: Episode, t: int) -> np.ndarray:
-    """[6, H, W] float32 of step t (numpy: single-threaded next to a training process)."""
-    return policy_image(ep.color[t], ep.height_m(t))
 
 
 def _clamp_pixel(p) -> tuple[int, int]:
@@ -65,13 +60,13 @@ def sample_from_episode(
     """The training sample of action step ``t`` of ``ep`` (see the module docstring)."""
     if not 0 <= t < ep.n_actions:
         raise IndexError(f"{ep.path}: step {t} has no action (episode has {ep.n_actions} actions)")
-    image = _image_array(ep, t)
+    image = ep.image(t)  # numpy: single-threaded next to a training process
     pick, place = ep.pick_pix[t], ep.place_pix[t]
     pick_theta = 0.0
     place_theta = float(ep.place_theta[t]) - float(ep.pick_theta[t])
     goal_image = None
     if goal == "image":
-        goal_image = _image_array(ep, t + 1 if seq else ep.n_steps - 1)
+        goal_image = ep.image(t + 1 if seq else ep.n_steps - 1)
     if augment.enabled:
         if rng is None:
             raise ValueError("augmentation needs a numpy Generator (rng)")
