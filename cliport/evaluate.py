@@ -125,10 +125,9 @@ def dataset_physics(data_dir: str | os.PathLike, task: str, split: str) -> dict:
 def goal_image(data_dir: str | os.PathLike, task: str, split: str, seed: int) -> np.ndarray:
     """The goal observation for image-goal policies: the stored demo's final step (as the
     original), as the ``[6, 320, 160]`` policy input."""
-    from cliport import data, envs
+    from cliport import data
 
-    episode = data.read_episode_by_seed(data_dir, task, split, seed)
-    return envs.policy_input(episode.observation(-1))
+    return data.read_episode_by_seed(data_dir, task, split, seed).image(-1)
 
 
 # ----------------------------------------------------------------------------- one episode

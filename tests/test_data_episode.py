@@ -60,6 +60,12 @@ def test_round_trip_identical_arrays(tmp_path):
     assert tuple(ep.place_pix[1]) == xyz_to_pix([0.6, 0.15, 0.05])
     np.testing.assert_allclose(ep.place_theta[:2], [-0.3, -0.6], atol=1e-6)
     assert np.isnan(ep.pick_pose[-1]).all() and (ep.pick_pix[-1] == -1).all()
+    # The policy input of a step (the image-goal evaluation reads the last one) is what the
+    # environment's observation would give the policy.
+    from cliport.envs import policy_input
+
+    for t in (0, -1):
+        np.testing.assert_array_equal(ep.image(t), policy_input(ep.observation(t)))
     np.testing.assert_allclose(ep.reward, [0.0, 0.5, 0.5])
     assert ep.infos[0]["objects"]["5"][0] == pytest.approx([0.5, 0.1, 0.02])
     assert ep.seed == 4 and ep.task == "demo-task"

@@ -222,7 +222,8 @@ class Episode:
         return {"color": self.color[t], "height": self.height_m(t)}
 
     def image(self, t: int) -> np.ndarray:
-        """The policy input ``[6, 320, 160]`` float32 of step t (:func:`cliport.geometry.policy_image`)."""
+        """The policy input ``[6, 320, 160]`` float32 of step t (negative counts from the end;
+        :func:`cliport.geometry.policy_image`)."""
         return policy_image(self.color[t], self.height_m(t))
 
     @property
