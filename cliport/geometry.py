@@ -39,6 +39,14 @@ def in_image(pixel, shape=IMAGE_SHAPE) -> bool:
     return 0 <= pixel[0] < shape[0] and 0 <= pixel[1] < shape[1]
 
 
+def pixel_pose(pixel, height: np.ndarray | float, theta: float, bounds=BOUNDS) -> np.ndarray:
+    """A policy's pixel and image rotation -> the world pose ``[x, y, z, yaw]`` (float64): the
+    position from :func:`pix_to_xyz` on the heightmap, and yaw = -theta, the original's
+    convention (rotations are taken about -z, B.5), not wrapped into (-pi, pi] (the original's
+    policy did not wrap either; a yaw and the same yaw minus 2 pi are one rotation)."""
+    return np.array([*pix_to_xyz(pixel, height, bounds), -float(theta)])
+
+
 def quat_from_yaw(yaw: float) -> tuple[float, float, float, float]:
     """Rotation about world z by ``yaw`` radians as an (x, y, z, w) quaternion."""
     return (0.0, 0.0, math.sin(yaw / 2.0), math.cos(yaw / 2.0))

@@ -201,9 +201,9 @@ class PickPlacePolicy(nn.Module):
             p0 = tuple(int(c) for c in pick.pixel[b].tolist())
             p1 = tuple(int(c) for c in place.pixel[b].tolist())
             t0, t1 = float(pick.theta[b]), float(place.theta[b])
-            # Rotations are taken about -z, and the place angle is relative to the pick (B.5).
-            pick_pose = np.array([*geometry.pix_to_xyz(p0, heights[b]), -t0])
-            place_pose = np.array([*geometry.pix_to_xyz(p1, heights[b]), -(t0 + t1)])
+            # The place angle is relative to the pick (B.5).
+            pick_pose = geometry.pixel_pose(p0, heights[b], t0)
+            place_pose = geometry.pixel_pose(p1, heights[b], t0 + t1)
             maps = None
             if return_heatmaps:
                 maps = {"pick": pick.heatmap[b].float().cpu().numpy(), "place": place.heatmap[b].float().cpu().numpy()}

@@ -169,6 +169,11 @@ def test_block_appears_at_expected_pixels(block_env):
     assert act["pick"][:2] == pytest.approx(geometry.pix_to_xyz((u, v), obs["height"])[:2], abs=1e-6)
     assert act["pick"][2] == pytest.approx(0.04, abs=0.002)
     assert act["pick"][3] == pytest.approx(-0.3) and act["place"][3] == pytest.approx(0.2)
+    # One pixel -> pose conversion (geometry.pixel_pose) behind this and PickPlacePolicy.act:
+    # yaw = -theta, not wrapped, as the original's policy.
+    far = pixel_action((u, v), (u, v), obs["height"], pick_theta=0.0, place_theta=4.0)
+    assert far["place"][3] == pytest.approx(-4.0)
+    np.testing.assert_array_equal(far["place"], geometry.pixel_pose((u, v), obs["height"], 4.0).astype(np.float32))
     x = policy_input(obs)
     assert x.shape == (6, 320, 160) and x.dtype == np.float32
     assert np.array_equal(x[3], obs["height"]) and np.array_equal(x[5], obs["height"])

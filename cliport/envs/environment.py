@@ -22,7 +22,7 @@ import pybullet
 from gymnasium import spaces
 from pybullet_utils import bullet_client
 
-from ..geometry import BOUNDS, IMAGE_SHAPE, TASK_BOUNDS, pix_to_xyz, quat_from_yaw
+from ..geometry import BOUNDS, IMAGE_SHAPE, TASK_BOUNDS, pixel_pose, quat_from_yaw
 from . import assets, cameras, footprint, heightmap
 from .grippers import END_EFFECTORS, TOOL_MOUNTS, robot_urdf
 from .primitives import PRIMITIVES
@@ -97,16 +97,12 @@ def pose_to_action(pose0, pose1) -> dict[str, np.ndarray]:
 
 def pixel_action(pick_pixel, place_pixel, height: np.ndarray, pick_theta: float = 0.0, place_theta: float = 0.0,
                  bounds=BOUNDS) -> dict[str, np.ndarray]:
-    """Pixel action ``(u, v)`` + image rotation ``theta`` (radians) -> world action, with the
-    policy's calibration: position from ``geometry.pix_to_xyz`` on the heightmap, world yaw
-    = -theta (the original's convention, B.5)."""
-
-    def one(pix, theta):
-        x, y, z = pix_to_xyz(pix, height, bounds)
-        yaw = math.remainder(-float(theta), 2 * math.pi)
-        return np.array([x, y, z, yaw], dtype=np.float32)
-
-    return {"pick": one(pick_pixel, pick_theta), "place": one(place_pixel, place_theta)}
+    """Pixel action ``(u, v)`` + image rotation ``theta`` (radians; the place angle absolute,
+    not relative to the pick) -> world action, with the policy's calibration
+    (:func:`cliport.geometry.pixel_pose`, which :meth:`PickPlacePolicy.act` uses too: position
+    from the heightmap, world yaw = -theta, not wrapped)."""
+    return {"pick": pixel_pose(pick_pixel, height, pick_theta, bounds).astype(np.float32),
+            "place": pixel_pose(place_pixel, height, place_theta, bounds).astype(np.float32)}
 
 
 #: The physics of the original code: descents that touch something keep pressing toward their
