@@ -3,8 +3,10 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.cliport-installed
-# Two pytest-xdist workers (one torch thread each) on the 2-core machines this runs on.
-PYTEST_ARGS ?= -n 2 --durations=25
+# Two pytest-xdist workers (one torch thread each) on the 2-core machines this runs on. worksteal:
+# a worker that runs out of tests takes queued ones from the other (with the default 'load',
+# one worker sat idle for the last 18 minutes while the other ran the full-size preset tests).
+PYTEST_ARGS ?= -n 2 --dist worksteal --durations=25
 
 .PHONY: install test test-ray test-fast quickstart clean
 

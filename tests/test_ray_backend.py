@@ -246,4 +246,5 @@ def test_an_ablation_table_runs_its_demos_and_evaluation_on_ray(local_ray, tmp_p
     ev.evaluate(copy, TASK, "val", 2, "all", data_dir=out / "data", workers=2, progress=False)
     ev.evaluate(copy, TASK, "test", 2, "best", data_dir=out / "data", workers=2, progress=False)
     assert _results(copy) == _results(run)
-    assert f"| Transporter | {cells[0]['test']:.1f} |" in (out / "table.md").read_text()
+    # the long-form table: method | task | demos | ours | interval | episodes | seeds | ...
+    assert f"| Transporter | {TASK} | 1 | {cells[0]['test']:.1f} | [" in (out / "table.md").read_text()
