@@ -55,7 +55,7 @@ def measure(task: str, seed: int) -> dict:
                      "brightness": round(d["brightness"], 3), "reset_s": round(seconds, 3)}
         if task.startswith("separating-piles"):
             row[name]["target_square"] = rc.target_square_pixels(obs, info["lang_goal"])
-    row["object_cells"] = rc.colour_difference(tiny, tiny)["object_cells"]
+    row["object_cells"] = int((tiny["height"] > rc.OBJECT_HEIGHT).sum())
     if task.startswith("separating-piles"):
         row["tiny_target_square"] = rc.target_square_pixels(tiny, info["lang_goal"])
     return row

@@ -179,15 +179,18 @@ def for_renderer(camera: Camera, renderer: str) -> Camera:
     return replace(camera, sample_offset=SAMPLE_OFFSETS[renderer], _cache={})
 
 
-def render(client, camera: Camera, renderer: int, *, segmentation: bool = True, rng: np.random.Generator | None = None):
+def render(client, camera: Camera, renderer: int, *, segmentation: bool = True, rng: np.random.Generator | None = None,
+           **lighting):
     """Render ``camera``: returns ``(color uint8 [H,W,3], depth float32 [H,W] metres along the
-    optical axis, segmentation int32 [H,W] body ids, -1 for none)``."""
+    optical axis, segmentation int32 [H,W] body ids, -1 for none)``. ``lighting`` replaces
+    ``getCameraImage``'s lighting options (``lightDirection``, ``lightColor``, ``shadow``, ...;
+    measurements only: the environment never passes any)."""
     view, proj = camera.matrices()
     h, w = camera.image_size
     flags = client.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX if segmentation else client.ER_NO_SEGMENTATION_MASK
     _, _, rgba, zbuf, seg = client.getCameraImage(
-        width=w, height=h, viewMatrix=view, projectionMatrix=proj, shadow=camera.shadow, flags=flags, renderer=renderer,
-        lightDirection=LIGHT_DIRECTION,
+        **{"width": w, "height": h, "viewMatrix": view, "projectionMatrix": proj, "shadow": camera.shadow, "flags": flags,
+           "renderer": renderer, "lightDirection": LIGHT_DIRECTION, **lighting},
     )
     color = np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)[..., :3].copy()
     zbuf = np.asarray(zbuf, dtype=np.float64).reshape(h, w)

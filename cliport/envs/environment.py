@@ -37,7 +37,7 @@ ACTION_HIGH = np.append(POSITION_HIGH, YAW_LIMIT).astype(np.float32)
 RENDERERS = ("auto", "egl", "tiny")
 #: The renderer when none is named: TinyRenderer, whose images are the original benchmark's (the
 #: original asked for the hardware renderer without loading the EGL plugin, so PyBullet drew
-#: with TinyRenderer). EGL is about 5x faster but shades objects differently, and none of its
+#: with TinyRenderer). EGL renders about 5x faster per observation but shades objects differently, and none of its
 #: lighting options but the light direction changes its images (bench/bench_renderers.py,
 #: docs/deviations.md "Renderer"), so it is a speed option a user names.
 DEFAULT_RENDERER = "tiny"

@@ -75,15 +75,10 @@ def lighting_sensitivity(env, options: dict | None = None) -> dict[str, float]:
     from . import cameras
 
     cam = env.cameras[0]
-    view, proj = cam.matrices()
-    h, w = cam.image_size
-    base_args = dict(width=w, height=h, viewMatrix=view, projectionMatrix=proj, renderer=env._render_flag,
-                     lightDirection=cameras.LIGHT_DIRECTION, shadow=cam.shadow,
-                     flags=env.client.ER_NO_SEGMENTATION_MASK)
 
     def image(**changes) -> np.ndarray:
-        rgba = env.client.getCameraImage(**{**base_args, **changes})[2]
-        return np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)[..., :3].astype(np.float64)
+        color, _, _ = cameras.render(env.client, cam, env._render_flag, segmentation=False, **changes)
+        return color.astype(np.float64)
 
     base = image()
     out = {}
