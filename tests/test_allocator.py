@@ -34,7 +34,10 @@ def _faults(mode: str, size: int = 64 << 20) -> int:
     # numpy asks for transparent huge pages on large arrays where the kernel allows it; whether it
     # gets them depends on the machine's memory state, and a 2 MiB page counts one fault for 512
     # small ones. Without the request both runs count small pages, which is what is compared.
-    env = {**os.environ, "NUMPY_MADVISE_HUGEPAGE": "0"}
+    # The probe starts from glibc's defaults: an earlier ``cliport`` command run in this process
+    # (cli.main) puts its MALLOC_* settings in os.environ for child processes.
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+    env["NUMPY_MADVISE_HUGEPAGE"] = "0"
     out = subprocess.run([sys.executable, "-c", PROBE, mode, str(size)], capture_output=True, text=True, check=True, env=env)
     return int(out.stdout.strip().splitlines()[-1])
 
