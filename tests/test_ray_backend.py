@@ -23,7 +23,7 @@ ray = pytest.importorskip("ray")
 from cliport import backends  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
-from helpers import TASK, TINY_TRANSPORTER, e2e_run, fake_env_factory, generate_and_kill  # noqa: E402,F401  (importable by the Ray workers too)
+from helpers import TASK, TINY_TRANSPORTER, fake_env_factory, generate_and_kill  # noqa: E402,F401  (importable by the Ray workers too)
 
 pytestmark = pytest.mark.ray
 
@@ -195,26 +195,9 @@ def _results(root: Path) -> dict[str, bytes]:
 
 
 @pytest.mark.slow
-def test_evaluation_on_ray_writes_the_local_pools_result_files(local_ray, tmp_path_factory, tmp_path):
-    from cliport import evaluate as ev
-
-    run = e2e_run(tmp_path_factory.getbasetemp())
-    out = {}
-    for backend in ("local", "ray"):
-        copy = tmp_path / backend
-        shutil.copytree(run, copy, ignore=shutil.ignore_patterns("eval"))
-        val = ev.evaluate(copy, TASK, "val", 2, "all", workers=2, backend=backend, progress=False)
-        test = ev.evaluate(copy, TASK, "test", 2, "best", workers=2, backend=backend, progress=False)
-        out[backend] = (val, test, _results(copy))
-    (val_a, test_a, files_a), (val_b, test_b, files_b) = out["local"], out["ray"]
-    assert len(files_a) >= 4 and files_a.keys() == files_b.keys()
-    for name in files_a:
-        assert files_a[name] == files_b[name], name
-    assert (val_a, test_a) == (val_b, test_b)
-
-
-@pytest.mark.slow
 def test_an_ablation_table_runs_its_demos_and_evaluation_on_ray(local_ray, tmp_path):
+    """Ray's demos and its evaluation result files (validation of every checkpoint, then the
+    best on test) are the local pool's, byte for byte."""
     import yaml
 
     from cliport import ablate
