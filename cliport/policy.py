@@ -195,15 +195,18 @@ class PickPlacePolicy(nn.Module):
             place = self.place.predict(image, goal_in, pivot=pick.pixel)
         finally:
             self.train(was_training)
-        heights = image[:, 3].cpu().numpy()
+        # Only the heights under the two predicted pixels leave the device, not the heightmap.
+        pixels = torch.stack([pick.pixel, place.pixel], 1).to(image.device)  # [B, 2 (pick, place), 2 (u, v)]
+        rows = torch.arange(image.shape[0], device=image.device)[:, None]
+        heights = image[rows, 3, pixels[..., 0], pixels[..., 1]].cpu().numpy()  # [B, 2]
+        pixels = pixels.cpu().tolist()
         actions = []
         for b in range(image.shape[0]):
-            p0 = tuple(int(c) for c in pick.pixel[b].tolist())
-            p1 = tuple(int(c) for c in place.pixel[b].tolist())
+            p0, p1 = tuple(pixels[b][0]), tuple(pixels[b][1])
             t0, t1 = float(pick.theta[b]), float(place.theta[b])
             # The place angle is relative to the pick (B.5).
-            pick_pose = geometry.pixel_pose(p0, heights[b], t0)
-            place_pose = geometry.pixel_pose(p1, heights[b], t0 + t1)
+            pick_pose = geometry.pixel_pose(p0, heights[b, 0], t0)
+            place_pose = geometry.pixel_pose(p1, heights[b, 1], t0 + t1)
             maps = None
             if return_heatmaps:
                 maps = {"pick": pick.heatmap[b].float().cpu().numpy(), "place": place.heatmap[b].float().cpu().numpy()}

@@ -573,9 +573,14 @@ def test_act_composes_the_place_yaw_from_the_pick_and_the_relative_transport_ang
 
     monkeypatch.setattr(policy.pick, "predict", fixed((100, 50), t0))
     monkeypatch.setattr(policy.place, "predict", fixed((200, 80), t1))
-    obs = {"color": np.zeros((320, 160, 3), np.uint8), "height": np.zeros((320, 160), np.float32)}
+    height = np.zeros((320, 160), np.float32)
+    height[100, 50], height[200, 80] = 0.03, 0.07
+    obs = {"color": np.zeros((320, 160, 3), np.uint8), "height": height}
     action = policy.act(obs)
     assert (action.pick, action.place) == ((100, 50), (200, 80))
+    # each pose's z is the height under its own pixel
+    assert tuple(action.pick_pose[:3]) == geometry.pix_to_xyz((100, 50), height)
+    assert tuple(action.place_pose[:3]) == geometry.pix_to_xyz((200, 80), height)
     assert action.pick_pose[3] == pytest.approx(-t0)
     assert action.place_pose[3] == pytest.approx(-(t0 + t1))
     monkeypatch.setattr(policy.pick, "predict", fixed((100, 50), 0.0))
