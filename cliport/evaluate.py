@@ -157,11 +157,10 @@ def rollout(policy, env, seed: int, goal_kind: str | None = None, goal_obs=None,
     after each action, until the episode ends or reaches the task's step limit.
 
     The goal each step: the instruction (``instruction`` if given, else the task's current
-    ``lang_goal``), ``goal_obs`` for image-goal policies, or none. The one rollout loop of the
+    ``lang_goal``), ``goal_obs`` for image-goal policies, or none. The policy is handed the
+    env's observation dict as it is (``policy.act(obs, goal)``). The one rollout loop of the
     library (evaluation and ``cliport show`` both use it).
     """
-    from cliport import envs
-
     goal_kind = goal_kind or getattr(policy, "goal_kind", "language")
     obs, info = env.reset(seed=int(seed))
     state = RolloutStep(0, obs, info, None, 0.0, 0.0, False, False, int(info["max_steps"]))  # set at reset by some tasks
@@ -173,7 +172,7 @@ def rollout(policy, env, seed: int, goal_kind: str | None = None, goal_obs=None,
             goal = goal_obs
         else:
             goal = None
-        action = policy.act(envs.policy_input(state.obs), goal)
+        action = policy.act(state.obs, goal)  # act takes the env's observation dict as it is
         obs, reward, terminated, truncated, info = env.step(action.env_action())
         state = RolloutStep(state.step + 1, obs, info, action, float(reward), state.total + float(reward),
                             bool(terminated), bool(truncated), state.max_steps)

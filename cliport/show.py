@@ -87,9 +87,7 @@ def _png_bytes(fig) -> bytes:
 def save_affordances(policy, obs: dict, goal, out: str | Path, instruction: str | None = None):
     """Run ``policy.act`` on ``obs`` and write the affordance picture to ``out`` (PNG).
     Returns the action."""
-    from cliport import envs
-
-    action = policy.act(envs.policy_input(obs), goal, return_heatmaps=True)
+    action = policy.act(obs, goal, return_heatmaps=True)
     fig = affordance_figure(np.asarray(obs["color"]), action, instruction)
     ckpt.atomic_write_bytes(out, _png_bytes(fig))
     return action

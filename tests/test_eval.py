@@ -39,6 +39,7 @@ class _Oracle:
 
     def act(self, obs, goal):
         assert isinstance(goal, str) and goal
+        assert isinstance(obs, dict) and {"color", "height"} <= obs.keys()  # the env's observation as it is
         action = self.env.oracle_action()
         return SimpleNamespace(env_action=lambda: action)
 
