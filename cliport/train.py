@@ -17,7 +17,7 @@ import contextlib
 import json
 import os
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Sequence
 
@@ -36,7 +36,7 @@ try:
 except Exception:  # pragma: no cover - builds without dynamo
     pass
 
-__all__ = ["SAVE_STEPS", "save_steps_for", "train", "main", "TrainResult", "sample_indices"]
+__all__ = ["SAVE_STEPS", "save_steps_for", "train", "main", "TrainConfig", "TrainResult", "sample_indices"]
 
 #: The original's checkpoint steps (REFERENCE D.2); truncated to the run's length.
 SAVE_STEPS = (1000, 2000, 3000, 4000, 5000, 7000, 10000, 20000, 40000, 80000, 120000, 160000,
@@ -320,23 +320,16 @@ def _check_run_args(run_dir: Path, args: dict) -> None:
             "use a new --out folder or the same settings to resume")
 
 
-def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.PathLike, *,
-          batch_size: int = 1, overrides: dict | Sequence[str] | None = None,
-          data_dir: str | os.PathLike | None = None, seed: int = 0,
-          save_steps: Sequence[int] | None = None, amp: str | None = None, workers: int = 0,
-          device: str | None = None, progress: bool = True, log_every: int = 1,
-          resume_every: int | None = 1000, sampler=None, stop_after: int | None = None,
-          channels_last: bool = False, keep_optimizer: str = "last", memory_check: bool = True,
-          activation_checkpointing: str | None = None, adam_impl: str | None = None,
-          optimizer_in_backward: bool = False) -> TrainResult:
-    """Train ``preset`` on ``task`` with ``demos`` demonstrations for ``steps`` iterations.
+@dataclass
+class TrainConfig:
+    """Everything one training run is given; checked when it is made.
 
     ``batch_size`` is per process; with ``torchrun`` the global batch is ``world * batch_size``.
-    The run resumes from ``out/checkpoints/last`` if present. ``sampler`` replaces the
-    ``cliport.data`` sampler (an object with ``step_batch(step, indices) -> batch dict``, see
-    :class:`cliport.data.TrainSampler`).
+    ``data_dir`` defaults to the run folder's parent's ``data/``; ``save_steps`` to the paper's
+    checkpoint steps truncated to ``steps`` (a 0 among them saves the untrained policy first).
+    ``amp``: ``bf16``, ``fp16`` or None (``"none"`` reads as None).
     ``resume_every`` writes a rolling resume checkpoint (``RUN/resume/``, not evaluated) every
-    that many steps, so an interrupted run loses at most that much work (None: off).
+    that many steps, so an interrupted run loses at most that much work (None or 0: off).
     ``stop_after`` stops (after checkpointing) at that step, to simulate an interruption.
     ``channels_last`` keeps the convolution weights in channels-last memory format (see
     ``bench/README.md`` for where it is faster); checkpoints are written contiguous either way.
@@ -344,171 +337,173 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
     newest checkpoint, the one a resume starts from; ``all`` keeps it in every checkpoint.
     ``memory_check`` refuses to start (``MemoryError``) when the available memory cannot hold
     the gradients and Adam moments on top of the weights.
-    ``activation_checkpointing`` (``streams`` or ``blocks``, :mod:`cliport.memory`) recomputes the
-    streams' activations in the backward pass instead of keeping them: less memory, the same
-    losses and gradients, about a forward pass more time. ``adam_impl`` picks Adam's
-    implementation (``for-loop``, ``foreach``, ``fused``; default
+    ``activation_checkpointing`` (``streams``, ``blocks`` or ``nested``, :mod:`cliport.memory`)
+    recomputes the streams' activations in the backward pass instead of keeping them: less
+    memory, the same losses and gradients, about a forward pass more time. ``adam_impl`` picks
+    Adam's implementation (``for-loop``, ``foreach``, ``fused``; default
     :data:`cliport.memory.DEFAULT_ADAM_IMPL`); ``optimizer_in_backward`` applies Adam to each
     parameter as soon as its gradient is ready and frees that gradient (not with ``amp="fp16"``
     or data-parallel training). All three keep the checkpoint files unchanged.
 
-    The task, the data and the spec are checked before any weight is built or any file written.
+    The field names are ``cliport train``'s option names (:meth:`from_args`).
     """
+
+    preset: str | dict
+    task: str
+    demos: int
+    steps: int
+    out: Path
+    batch_size: int = 1
+    overrides: dict | Sequence[str] | None = None
+    data_dir: Path | None = None
+    seed: int = 0
+    save_steps: Sequence[int] | None = None
+    amp: str | None = None
+    workers: int = 0
+    device: str | None = None
+    progress: bool = True
+    log_every: int = 1
+    resume_every: int | None = 1000
+    stop_after: int | None = None
+    channels_last: bool = False
+    keep_optimizer: str = "last"
+    memory_check: bool = True
+    activation_checkpointing: str | None = None
+    adam_impl: str | None = None
+    optimizer_in_backward: bool = False
+
+    def __post_init__(self):
+        self.out = Path(self.out)
+        self.data_dir = Path(self.data_dir) if self.data_dir is not None else self.out.parent / "data"
+        self.demos, self.steps, self.batch_size, self.seed = int(self.demos), int(self.steps), int(self.batch_size), int(self.seed)
+        if self.steps < 1:
+            raise ValueError(f"steps must be at least 1, got {self.steps}")
+        if self.batch_size < 1:
+            raise ValueError(f"batch size must be at least 1, got {self.batch_size}")
+        if self.amp in ("", "none", "fp32"):
+            self.amp = None
+        if self.amp not in (None, "bf16", "fp16"):
+            raise ValueError(f"amp: expected bf16, fp16 or none, got {self.amp!r}")
+        self.resume_every = self.resume_every or None
+        self.adam_impl = memory.DEFAULT_ADAM_IMPL if self.adam_impl is None else self.adam_impl
+        if self.adam_impl not in memory.ADAM_IMPLS:
+            raise ValueError(f"adam_impl: expected one of {', '.join(memory.ADAM_IMPLS)}, got {self.adam_impl!r}")
+        if self.activation_checkpointing is not None and self.activation_checkpointing not in memory.CHECKPOINT_LEVELS:
+            raise ValueError(f"activation_checkpointing: expected one of {', '.join(memory.CHECKPOINT_LEVELS)} "
+                             f"or None, got {self.activation_checkpointing!r}")
+        if self.keep_optimizer not in ("last", "all"):
+            raise ValueError(f"keep_optimizer: expected 'last' or 'all', got {self.keep_optimizer!r}")
+
+    @classmethod
+    def from_args(cls, args) -> TrainConfig:
+        """The config of parsed ``cliport train`` options (an ``argparse.Namespace`` whose
+        destinations are the field names; others are ignored)."""
+        given = vars(args)
+        return cls(**{f.name: given[f.name] for f in fields(cls) if f.name in given})
+
+    @property
+    def checkpoint_steps(self) -> list[int]:
+        return save_steps_for(self.steps, self.save_steps)
+
+    def run_record(self, spec: dict, world: int) -> dict:
+        """What ``run.json`` records (a resume must match its task, demos, batch, seed and spec)."""
+        return {"preset": self.preset if isinstance(self.preset, str) else None, "task": self.task,
+                "n_demos": self.demos, "batch_size": self.batch_size * world, "seed": self.seed, "spec": spec,
+                "steps": self.steps, "data_dir": str(self.data_dir.resolve()), "amp": self.amp, "world_size": world,
+                "channels_last": bool(self.channels_last), "activation_checkpointing": self.activation_checkpointing,
+                "adam_impl": self.adam_impl, "optimizer_in_backward": bool(self.optimizer_in_backward)}
+
+
+@dataclass
+class _Trainee:
+    """The model a run trains and the state it resumes: what :func:`_build_or_restore` returns."""
+
+    policy: torch.nn.Module
+    model: torch.nn.Module  # the policy, or its DistributedDataParallel wrapper
+    optimizer: object
+    scaler: torch.amp.GradScaler
+    resume_step: int
+
+
+def train(config: TrainConfig | str | dict, *args, sampler=None, **kwargs) -> TrainResult:
+    """Train as ``config`` (a :class:`TrainConfig`) says; or ``train(preset, task, demos, steps,
+    out, **settings)``, which makes the config of those arguments.
+
+    The run resumes from ``out/checkpoints/last`` if present. ``sampler`` replaces the
+    ``cliport.data`` sampler (an object with ``step_batch(step, indices) -> batch dict``, see
+    :class:`cliport.data.TrainSampler`). The task, the data and the spec are checked before any
+    weight is built or any file written.
+    """
+    if isinstance(config, TrainConfig):
+        if args or kwargs:
+            raise TypeError("train(config): the settings belong in the TrainConfig, not beside it")
+    else:
+        config = TrainConfig(config, *args, **kwargs)
     import cliport
 
-    run_dir = Path(out)
-    dist_info = _init_distributed(device)
-    if device is None:
-        dev = torch.device(f"cuda:{dist_info.local_rank}" if torch.cuda.is_available() else "cpu")
-    else:
-        dev = torch.device(device)
-    if steps < 1:
-        raise ValueError(f"steps must be at least 1, got {steps}")
-    if batch_size < 1:
-        raise ValueError(f"batch size must be at least 1, got {batch_size}")
-    global_batch = batch_size * dist_info.world
-    spec = _resolve_spec(preset, overrides)
-    data_dir = Path(data_dir) if data_dir is not None else run_dir.parent / "data"
-    adam_impl = memory.DEFAULT_ADAM_IMPL if adam_impl is None else adam_impl
-    if adam_impl not in memory.ADAM_IMPLS:
-        raise ValueError(f"adam_impl: expected one of {', '.join(memory.ADAM_IMPLS)}, got {adam_impl!r}")
-    if activation_checkpointing is not None and activation_checkpointing not in memory.CHECKPOINT_LEVELS:
-        raise ValueError(f"activation_checkpointing: expected one of {', '.join(memory.CHECKPOINT_LEVELS)} "
-                         f"or None, got {activation_checkpointing!r}")
-    if optimizer_in_backward:
-        memory.check_in_backward(amp=amp, world=dist_info.world)
-    run_args = {"preset": preset if isinstance(preset, str) else None, "task": task, "n_demos": int(demos),
-                "batch_size": int(global_batch), "seed": int(seed), "spec": spec, "steps": int(steps),
-                "data_dir": str(data_dir.resolve()), "amp": amp, "world_size": dist_info.world,
-                "channels_last": bool(channels_last), "activation_checkpointing": activation_checkpointing,
-                "adam_impl": adam_impl, "optimizer_in_backward": bool(optimizer_in_backward)}
+    run_dir, steps = config.out, config.steps
+    dist_info = _init_distributed(config.device)
+    dev = torch.device(config.device if config.device is not None else
+                       f"cuda:{dist_info.local_rank}" if torch.cuda.is_available() else "cpu")
+    spec = _resolve_spec(config.preset, config.overrides)
+    if config.optimizer_in_backward:
+        memory.check_in_backward(amp=config.amp, world=dist_info.world)
+    run_args = config.run_record(spec, dist_info.world)
     _check_run_args(run_dir, run_args)
-    checkpoint_steps = save_steps_for(steps, save_steps)
-    if keep_optimizer not in ("last", "all"):
-        raise ValueError(f"keep_optimizer: expected 'last' or 'all', got {keep_optimizer!r}")
 
     # Bad input fails here, before any weight exists and before the run folder is written.
     from cliport.specs import naming_source
 
-    with naming_source(preset):
+    with naming_source(config.preset):
         goal_kind = cliport.validate(spec).get("goal", "language")
     latest = ckpt.latest_for_resume(run_dir)
-    if sampler is None and (latest is None or latest[0] < steps):
-        check_task(task, data_dir)
-        sampler = open_training_data(task, demos, data_dir, seed, goal_kind)
+    if sampler is None and (latest is None or latest[0] < steps):  # the data of the steps still to run
+        check_task(config.task, config.data_dir)
+        sampler = open_training_data(config.task, config.demos, config.data_dir, config.seed, goal_kind)
 
-    # Model and optimizer, then resume.
-    resume_step = 0
     existing = ckpt.list_checkpoints(run_dir)
-    if latest is not None:
-        resume_step, folder = latest
-        loaded = ckpt.load_training_state(folder)
-        policy = cliport.load(folder)
-        state = loaded["state"]
-    else:
-        policy = build_policy(spec, seed)
-        state = None
-    policy.to(dev)
-    if dev.type == "cpu":
-        # Denormal floats (below 1.2e-38) make CPU arithmetic up to ~100x slower. Once the
-        # heatmaps sharpen, the softmax over 1.8M place logits underflows into them and the
-        # backward passes slowed from 3.7 to 23 s per step; flushing them to zero changes nothing
-        # a float32 or bf16 loss can show. (Process-wide, like torch.set_num_threads.)
-        torch.set_flush_denormal(True)
-    if channels_last:
-        policy.to(memory_format=torch.channels_last)
-    policy.train()
-    if activation_checkpointing is not None:
-        memory.apply_activation_checkpointing(policy, activation_checkpointing)
-    params = list(policy.trainable_parameters())
-    model = policy
-    if dist_info.enabled:
-        from torch.nn.parallel import DistributedDataParallel
-
-        # Gradients are averaged over ranks by DDP's reducer (the policy's forward is its loss).
-        # Frozen encoders hold no trainable parameter, and every trainable one gets a gradient
-        # in each step, so the default static reduction applies.
-        model = DistributedDataParallel(policy, device_ids=[dev.index] if dev.type == "cuda" else None)
-    if memory_check and dev.type == "cpu":
-        check_memory(params)
-    # The original keeps one Adam for the attention (pick) parameters and one for the transport
-    # (place) parameters. Adam is per-parameter, and the two sets are disjoint, so a single Adam
-    # over both equals the pair exactly.
-    if optimizer_in_backward:
-        optimizer = memory.OptimizerInBackward(params, LR, adam_impl)
-    else:
-        optimizer = memory.make_adam(params, LR, adam_impl)
-    if state is not None:
-        try:
-            if optimizer_in_backward:
-                optimizer.load_state_dict(loaded["optimizer"])
-            else:  # the saved flags (foreach, fused) give way to this run's choice
-                memory.load_adam_state(optimizer, loaded["optimizer"], adam_impl)
-        except (ValueError, KeyError, RuntimeError) as e:
-            raise ckpt.CheckpointError(f"{folder / 'optimizer.json'}: does not match the policy ({e})") from None
-        torch.set_rng_state(ckpt.torch_rng_from_json(state["rng"]["torch"]))
-        if torch.cuda.is_available() and state["rng"].get("cuda") is not None and dev.type == "cuda":
-            torch.cuda.set_rng_state(ckpt.torch_rng_from_json(state["rng"]["cuda"]), dev)
-    else:
-        torch.manual_seed(seed + 1_000_003 * dist_info.rank)
-    scaler = torch.amp.GradScaler(dev.type, enabled=(amp == "fp16"))
-    if state is not None and state.get("grad_scaler") and amp == "fp16":
-        scaler.load_state_dict(state["grad_scaler"])
-
+    trainee = _build_or_restore(config, spec, latest, dev, dist_info)
     if dist_info.main:
         run_dir.mkdir(parents=True, exist_ok=True)
         ckpt.atomic_write_json(run_dir / "run.json", run_args)
-    result = TrainResult(run_dir=run_dir, steps=steps, resumed_from=resume_step,
+    result = TrainResult(run_dir=run_dir, steps=steps, resumed_from=trainee.resume_step,
                          checkpoints=[s for s, _ in existing])
-    if 0 in (save_steps or ()) and latest is None:
+
+    def save(step: int, kind: str = "checkpoints"):
+        _save(run_dir, step, trainee.policy, trainee.optimizer, trainee.scaler, dev, dist_info, config.amp, kind=kind,
+              keep_optimizer=config.keep_optimizer)
+
+    if 0 in (config.save_steps or ()) and latest is None:
         # Step 0 asked for: the untrained policy, saved before any update (a learning curve's floor).
-        _save(run_dir, 0, policy, optimizer, scaler, dev, dist_info, amp)
+        save(0)
         result.checkpoints.append(0)
-    if resume_step >= steps:
+    if trainee.resume_step >= steps:
         return result
 
-    if sampler is None:
-        sampler = open_training_data(task, demos, data_dir, seed, getattr(policy, "goal_kind", "language"))
-    batches = _Batches(sampler, global_batch, dist_info, workers)
-    logger = _Logger(run_dir, resume_step, enabled=dist_info.main)
-    last_step = steps if stop_after is None else min(steps, stop_after)
+    checkpoint_steps = config.checkpoint_steps
+    batches = _Batches(sampler, config.batch_size * dist_info.world, dist_info, config.workers)
+    logger = _Logger(run_dir, trainee.resume_step, enabled=dist_info.main)
+    last_step = steps if config.stop_after is None else min(steps, config.stop_after)
     bar = None
-    if progress and dist_info.main:
+    if config.progress and dist_info.main:
         from tqdm import tqdm
 
-        bar = tqdm(total=steps, initial=resume_step, desc=f"train {task}", unit="it", dynamic_ncols=True)
+        bar = tqdm(total=steps, initial=trainee.resume_step, desc=f"train {config.task}", unit="it", dynamic_ncols=True)
     try:
-        for step, batch in batches.iterate(resume_step + 1, last_step):
-            with _autocast(amp, dev):
-                losses = model(batch)
-            total = losses["total"]
-            if not torch.isfinite(total.detach()):
-                raise FloatingPointError(f"step {step}: the loss is {total.item()} (pick "
-                                         f"{losses['pick'].item()}, place {losses['place'].item()})")
-            scaler.scale(total.float()).backward()  # with optimizer_in_backward, this also steps
-            if not optimizer_in_backward:
-                scaler.step(optimizer)
-                scaler.update()
-            # Free the gradients as soon as they are applied, not at the next backward: the
-            # next forward pass then runs without a weights-sized block of stale gradients.
-            optimizer.zero_grad(set_to_none=True)
-            values = torch.stack([losses["pick"].detach().float(), losses["place"].detach().float(),
-                                  total.detach().float()])
-            if dist_info.enabled:
-                values = _allreduce_mean(values, dist_info.world)
-            record = {"pick": float(values[0]), "place": float(values[1]), "total": float(values[2])}
+        for step, batch in batches.iterate(trainee.resume_step + 1, last_step):
+            record = _train_step(trainee, batch, step, config, dev, dist_info)
             result.losses.append({"step": step, **record})
-            if step % log_every == 0 or step in checkpoint_steps:
+            if step % config.log_every == 0 or step in checkpoint_steps:
                 logger.log(step, {**record, "lr": LR})
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(pick=f"{record['pick']:.4g}", place=f"{record['place']:.4g}")  # mean losses are ~1e-4
             if step in checkpoint_steps:
-                _save(run_dir, step, policy, optimizer, scaler, dev, dist_info, amp, keep_optimizer=keep_optimizer)
+                save(step)
                 result.checkpoints.append(step)
-            elif (resume_every and step % resume_every == 0) or (stop_after is not None and step == last_step):
-                _save(run_dir, step, policy, optimizer, scaler, dev, dist_info, amp, kind="resume",
-                      keep_optimizer=keep_optimizer)
+            elif (config.resume_every and step % config.resume_every == 0) or (config.stop_after is not None
+                                                                               and step == last_step):
+                save(step, kind="resume")
     finally:
         if bar is not None:
             bar.close()
@@ -519,6 +514,91 @@ def train(preset: str | dict, task: str, demos: int, steps: int, out: str | os.P
             dist.barrier()
             dist.destroy_process_group()
     return result
+
+
+def _build_or_restore(config: TrainConfig, spec: dict, latest, dev: torch.device, dist_info: _Dist) -> _Trainee:
+    """The policy (new, from ``config.seed``, or the newest checkpoint's), on ``dev`` in training
+    mode, its optimizer and gradient scaler, and the torch generator as the run left it."""
+    import cliport
+
+    state = None
+    if latest is not None:
+        resume_step, folder = latest
+        loaded = ckpt.load_training_state(folder)
+        policy = cliport.load(folder)
+        state = loaded["state"]
+    else:
+        resume_step = 0
+        policy = build_policy(spec, config.seed)
+    policy.to(dev)
+    if dev.type == "cpu":
+        # Denormal floats (below 1.2e-38) make CPU arithmetic up to ~100x slower. Once the
+        # heatmaps sharpen, the softmax over 1.8M place logits underflows into them and the
+        # backward passes slowed from 3.7 to 23 s per step; flushing them to zero changes nothing
+        # a float32 or bf16 loss can show. (Process-wide, like torch.set_num_threads.)
+        torch.set_flush_denormal(True)
+    if config.channels_last:
+        policy.to(memory_format=torch.channels_last)
+    policy.train()
+    if config.activation_checkpointing is not None:
+        memory.apply_activation_checkpointing(policy, config.activation_checkpointing)
+    params = list(policy.trainable_parameters())
+    model = policy
+    if dist_info.enabled:
+        from torch.nn.parallel import DistributedDataParallel
+
+        # Gradients are averaged over ranks by DDP's reducer (the policy's forward is its loss).
+        # Frozen encoders hold no trainable parameter, and every trainable one gets a gradient
+        # in each step, so the default static reduction applies.
+        model = DistributedDataParallel(policy, device_ids=[dev.index] if dev.type == "cuda" else None)
+    if config.memory_check and dev.type == "cpu":
+        check_memory(params)
+    # The original keeps one Adam for the attention (pick) parameters and one for the transport
+    # (place) parameters. Adam is per-parameter, and the two sets are disjoint, so a single Adam
+    # over both equals the pair exactly.
+    if config.optimizer_in_backward:
+        optimizer = memory.OptimizerInBackward(params, LR, config.adam_impl)
+    else:
+        optimizer = memory.make_adam(params, LR, config.adam_impl)
+    if state is not None:
+        try:
+            if config.optimizer_in_backward:
+                optimizer.load_state_dict(loaded["optimizer"])
+            else:  # the saved flags (foreach, fused) give way to this run's choice
+                memory.load_adam_state(optimizer, loaded["optimizer"], config.adam_impl)
+        except (ValueError, KeyError, RuntimeError) as e:
+            raise ckpt.CheckpointError(f"{folder / 'optimizer.json'}: does not match the policy ({e})") from None
+        torch.set_rng_state(ckpt.torch_rng_from_json(state["rng"]["torch"]))
+        if torch.cuda.is_available() and state["rng"].get("cuda") is not None and dev.type == "cuda":
+            torch.cuda.set_rng_state(ckpt.torch_rng_from_json(state["rng"]["cuda"]), dev)
+    else:
+        torch.manual_seed(config.seed + 1_000_003 * dist_info.rank)
+    scaler = torch.amp.GradScaler(dev.type, enabled=(config.amp == "fp16"))
+    if state is not None and state.get("grad_scaler") and config.amp == "fp16":
+        scaler.load_state_dict(state["grad_scaler"])
+    return _Trainee(policy, model, optimizer, scaler, resume_step)
+
+
+def _train_step(trainee: _Trainee, batch: dict, step: int, config: TrainConfig, dev: torch.device,
+                dist_info: _Dist) -> dict[str, float]:
+    """One update on ``batch``; returns the step's losses (averaged over ranks)."""
+    with _autocast(config.amp, dev):
+        losses = trainee.model(batch)
+    total = losses["total"]
+    if not torch.isfinite(total.detach()):
+        raise FloatingPointError(f"step {step}: the loss is {total.item()} (pick "
+                                 f"{losses['pick'].item()}, place {losses['place'].item()})")
+    trainee.scaler.scale(total.float()).backward()  # with optimizer_in_backward, this also steps
+    if not config.optimizer_in_backward:
+        trainee.scaler.step(trainee.optimizer)
+        trainee.scaler.update()
+    # Free the gradients as soon as they are applied, not at the next backward: the next forward
+    # pass then runs without a weights-sized block of stale gradients.
+    trainee.optimizer.zero_grad(set_to_none=True)
+    values = torch.stack([losses["pick"].detach().float(), losses["place"].detach().float(), total.detach().float()])
+    if dist_info.enabled:
+        values = _allreduce_mean(values, dist_info.world)
+    return {"pick": float(values[0]), "place": float(values[1]), "total": float(values[2])}
 
 
 def _save(run_dir, step, policy, optimizer, scaler, dev, dist_info, amp, kind="checkpoints", keep_optimizer="last"):
@@ -542,13 +622,6 @@ def _save(run_dir, step, policy, optimizer, scaler, dev, dist_info, amp, kind="c
 # ----------------------------------------------------------------------------- command line
 
 
-def _parse_sets(values: Sequence[str]) -> list[str]:
-    for v in values:
-        if "=" not in v:
-            raise SystemExit(f"--set {v!r}: expected key=value")
-    return list(values)
-
-
 # The parser lives in a module without torch, so `cliport train --help` answers at once.
 from cliport.train_args import build_parser  # noqa: E402
 
@@ -565,15 +638,7 @@ def main(argv: list[str] | None = None) -> int:
     from cliport.registry import SpecError
 
     try:
-        res = train(args.preset, args.task, args.demos, args.steps, args.out, batch_size=args.batch_size,
-                    overrides=_parse_sets(args.sets) or None, data_dir=args.data, seed=args.seed,
-                    save_steps=args.save_steps, amp=None if args.amp == "none" else args.amp,
-                    workers=args.workers, device=args.device, progress=not args.no_progress,
-                    log_every=args.log_every, resume_every=args.resume_every or None,
-                    channels_last=args.channels_last, keep_optimizer=args.keep_optimizer,
-                    memory_check=not args.no_memory_check,
-                    activation_checkpointing=args.activation_checkpointing, adam_impl=args.adam_impl,
-                    optimizer_in_backward=args.optimizer_in_backward)
+        res = train(TrainConfig.from_args(args))
     except (SpecError, EpisodeError, ckpt.CheckpointError, FileNotFoundError, ValueError, FloatingPointError) as e:
         print(f"cliport train: error: {e}", file=sys.stderr)
         return 1

@@ -10,7 +10,15 @@ from cliport.cli_util import add_data_root, add_output, command_parser
 __all__ = ["build_parser"]
 
 
+def _key_value(text: str) -> str:
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected key=value")
+    return text
+
+
 def build_parser() -> argparse.ArgumentParser:
+    """The options of ``cliport train``; their destinations are the fields of
+    :class:`cliport.train.TrainConfig` (``--low-memory`` sets three of them)."""
     p = command_parser(
         "cliport train", "Train a policy from a preset (resumable: run the same command again to continue).",
         ["cliport train --preset cliport --task put-block-in-bowl-seen-colors --demos 100 --steps 201000 "
@@ -20,10 +28,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--demos", type=int, required=True, metavar="N", help="number of training demonstrations")
     p.add_argument("--steps", type=int, required=True, help="training iterations")
     p.add_argument("--batch-size", type=int, default=1, help="batch per process (default 1, as the paper)")
-    p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+    p.add_argument("--set", dest="overrides", action="append", type=_key_value, default=None, metavar="KEY=VALUE",
                    help="spec override (dotted key), repeatable")
     add_output(p, "run folder: checkpoints, losses, run.json", required=True)
-    add_data_root(p, "the training demos (default: the run folder's parent's data/)", default=None)
+    add_data_root(p, "the training demos (default: the run folder's parent's data/)", default=None, dest="data_dir")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--save-steps", type=int, nargs="+", default=None,
                    help="checkpoint steps (default: the paper's, truncated to --steps)")
@@ -51,8 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the least memory with the same numbers: --activation-checkpointing nested (unless "
                         "given), --optimizer-in-backward, and freed memory handed back to the OS at once "
                         "(cliport.allocator.return_freed_memory); slower")
-    p.add_argument("--no-memory-check", action="store_true",
+    p.add_argument("--no-memory-check", dest="memory_check", action="store_false",
                    help="start even when the available memory looks too small for the run")
     p.add_argument("--log-every", type=int, default=1)
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", dest="progress", action="store_false")
     return p

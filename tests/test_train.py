@@ -43,6 +43,35 @@ def test_save_steps_are_the_papers_truncated_plus_the_last():
     assert tr.save_steps_for(5, []) == [5]
 
 
+def test_one_config_object_is_the_command_lines_options_and_checks_itself():
+    from dataclasses import fields
+
+    from cliport.train_args import build_parser
+
+    parser = build_parser()
+    # every setting but the interruption switch is an option of `cliport train`, under its own name
+    assert {f.name for f in fields(tr.TrainConfig)} - {a.dest for a in parser._actions} == {"stop_after"}
+    base = ["--preset", "transporter", "--task", TASK, "--demos", "2", "--steps", "5", "--out", "runs/x"]
+    config = tr.TrainConfig.from_args(parser.parse_args(
+        base + ["--set", "place.n_rotations=12", "--data", "d", "--no-progress", "--amp", "none", "--resume-every", "0",
+                "--no-memory-check"]))
+    assert (config.overrides, config.data_dir, config.progress, config.amp, config.resume_every, config.memory_check) \
+        == (["place.n_rotations=12"], Path("d"), False, None, None, False)
+    assert config.adam_impl == "fused" and config.checkpoint_steps == [5]
+    assert tr.TrainConfig.from_args(parser.parse_args(base)).data_dir == Path("runs/data")  # the run's parent's data/
+    record = config.run_record({"type": "x"}, world=2)
+    assert (record["batch_size"], record["n_demos"], record["world_size"]) == (2, 2, 2)
+    for bad, match in (({"steps": 0}, "steps must be at least 1"), ({"batch_size": 0}, "batch size"),
+                       ({"amp": "fp8"}, "amp: expected bf16, fp16 or none"), ({"keep_optimizer": "some"}, "keep_optimizer"),
+                       ({"adam_impl": "sgd"}, "adam_impl"), ({"activation_checkpointing": "all"}, "activation_checkpointing")):
+        with pytest.raises(ValueError, match=match):
+            tr.TrainConfig(**{"preset": "transporter", "task": TASK, "demos": 1, "steps": 5, "out": "runs/x", **bad})
+    with pytest.raises(TypeError, match="belong in the TrainConfig"):
+        tr.train(config, steps=3)
+    with pytest.raises(SystemExit):
+        parser.parse_args(base + ["--set", "no-equals-sign"])
+
+
 def test_ranks_split_the_global_batch_of_one_process():
     one = list(tr.sample_indices(4))
     two = list(tr.sample_indices(4, rank=0, world=2)) + list(tr.sample_indices(4, rank=1, world=2))

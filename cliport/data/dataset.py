@@ -103,13 +103,9 @@ def collate_batch(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for key in samples[0]:
         vals = [s[key] for s in samples]
-        if isinstance(vals[0], torch.Tensor):
-            # numpy stacks single-threaded: the trainer owns the torch threads
-            out[key] = torch.from_numpy(np.stack([v.numpy() for v in vals]))
-        elif isinstance(vals[0], str):
-            out[key] = list(vals)
-        else:
-            out[key] = list(vals)
+        # Tensors are stacked as they are (in a loader worker torch runs one thread; without
+        # workers the stack runs between the trainer's own steps); anything else is a list.
+        out[key] = torch.stack(vals) if isinstance(vals[0], torch.Tensor) else list(vals)
     return out
 
 
