@@ -41,141 +41,62 @@ Class attributes a component may declare for its parent to read (rather than its
 name): heads declare ``kind`` (``"pick"`` or ``"place"``) and ``goal_image`` (whether the goal
 is a goal image).
 
-This module depends on the standard library only.
+The markers, the value checker and :class:`SpecError` live in :mod:`cliport.schema` (and are
+importable from here); this module holds the registries, schema extraction from constructors,
+and the validation and building of spec trees. Both depend on the standard library only.
 """
 from __future__ import annotations
 
 import contextvars
-import difflib
 import inspect
 import types
 import typing
-from dataclasses import dataclass
-from typing import Any, Callable, Literal, Union
+from dataclasses import dataclass, field, replace
+from typing import Any, Callable, Union
 
-from cliport.errors import CliportError
+from cliport.schema import (  # noqa: F401  (re-exported: the schema markers are part of this module's interface)
+    DERIVED,
+    Child,
+    Constraint,
+    MultipleOf,
+    Option,
+    Range,
+    SpecError,
+    check_constraints,
+    check_value,
+    join_path,
+    strip_annotated,
+    suggest,
+    type_name,
+)
 
 __all__ = ["SpecError", "Registry", "Child", "DERIVED", "Option", "Constraint", "Range", "MultipleOf",
            "join_path", "current_path", "registries"]
 
 
-class SpecError(CliportError, ValueError):
-    """A spec is invalid. ``path`` is the dotted path of the offending node or option."""
-
-    def __init__(self, path: str, message: str):
-        self.path = path or "<root>"
-        self.message = message
-        super().__init__(f"{self.path}: {message}")
-
-
-class _DerivedMarker:
-    def __repr__(self) -> str:  # pragma: no cover - cosmetic
-        return "DERIVED"
-
-
-#: Marks a constructor argument whose value the parent derives; see the module docstring.
-DERIVED = _DerivedMarker()
-
-
-@dataclass(frozen=True)
-class Child:
-    """Marks a constructor argument that is a nested spec for the registry of ``role``."""
-
-    role: str
-
-
-class Constraint:
-    """Base of the constraint markers: ``problem(value)`` says what is wrong, or None."""
-
-    reason: str = ""
-
-    def problem(self, value: Any) -> str | None:  # pragma: no cover - abstract
-        raise NotImplementedError
-
-    def describe(self) -> str:  # pragma: no cover - abstract
-        raise NotImplementedError
-
-    def _why(self) -> str:
-        return f" ({self.reason})" if self.reason else ""
-
-
-@dataclass(frozen=True)
-class Range(Constraint):
-    """A number within ``[min, max]`` (either bound may be omitted)."""
-
-    min: float | None = None
-    max: float | None = None
-    reason: str = ""
-
-    def problem(self, value: Any) -> str | None:
-        if self.min is not None and value < self.min:
-            return f"must be at least {self.min}{self._why()}, got {value!r}"
-        if self.max is not None and value > self.max:
-            return f"must be at most {self.max}{self._why()}, got {value!r}"
-        return None
-
-    def describe(self) -> str:
-        bounds = [f">= {self.min}"] if self.min is not None else []
-        return ", ".join(bounds + ([f"<= {self.max}"] if self.max is not None else []))
-
-
-@dataclass(frozen=True)
-class MultipleOf(Constraint):
-    """An integer multiple of ``factor``."""
-
-    factor: int
-    reason: str = ""
-
-    def problem(self, value: Any) -> str | None:
-        if value % self.factor:
-            return f"must be a multiple of {self.factor}{self._why()}, got {value!r}"
-        return None
-
-    def describe(self) -> str:
-        return f"multiple of {self.factor}"
-
-
-def _constraints(extras) -> list[Constraint]:
-    return [e for e in extras if isinstance(e, Constraint)]
-
-
-def _check_constraints(value: Any, extras, path: str) -> None:
-    if value is None:
-        return
-    for constraint in _constraints(extras):
-        problem = constraint.problem(value)
-        if problem is not None:
-            raise SpecError(path, problem)
-
-
-@dataclass
-class Option:
-    name: str
-    annotation: Any
-    default: Any
-    required: bool
-    derived: bool
-    child: Child | None
-
-    def describe(self) -> str:
-        kind = f"spec of {self.child.role}" if self.child else _type_name(self.annotation)
-        if self.required:
-            return f"{self.name}: {kind} (required)"
-        return f"{self.name}: {kind} = {self.default!r}"
-
-
 _registries: dict[str, "Registry"] = {}
-_build_path: contextvars.ContextVar[str] = contextvars.ContextVar("cliport_build_path", default="")
-# id(spec node) -> the dotted path where the spec writes it, for the nodes handed to a
-# component's constructor while it runs. A parent may pass such a node on as a template (the
-# policy's ``streams`` go to both heads); built there, its errors still name the path a user
-# can set (``streams.semantic.vision.weights``), not where the template was used.
-_spec_paths: contextvars.ContextVar[dict[int, str]] = contextvars.ContextVar("cliport_spec_paths", default={})  # noqa: B039 - read only: build() sets a new dict, never mutates it
 
 
-# id(resolved node) -> (node, role) for the tree the enclosing build() validated: the nested
-# build() calls of its components reuse those results instead of validating their subtree again.
-_validated: contextvars.ContextVar[dict[int, tuple[dict, str]]] = contextvars.ContextVar("cliport_validated", default={})  # noqa: B039 - read only: build() sets a new dict, never mutates it
+@dataclass(frozen=True)
+class _Building:
+    """What the ``build`` calls in progress tell the nested ones (one context variable).
+
+    ``path``: the dotted spec path of the component being built. ``spec_paths``: id(spec node)
+    -> the path where the spec writes it, for the nodes handed to a component's constructor
+    while it runs; a parent may pass such a node on as a template (the policy's ``streams`` go
+    to both heads), and built there its errors still name the path a user can set
+    (``streams.semantic.vision.weights``), not where the template was used. ``validated``:
+    id(resolved node) -> (node, role) for the tree the enclosing ``build`` validated, so the
+    nested ``build`` calls of its components reuse those results instead of validating their
+    subtree again. Read only: each ``build`` sets a new one.
+    """
+
+    path: str = ""
+    spec_paths: dict[int, str] = field(default_factory=dict)
+    validated: dict[int, tuple[dict, str]] = field(default_factory=dict)
+
+
+_building: contextvars.ContextVar[_Building] = contextvars.ContextVar("cliport_building", default=_Building())  # noqa: B039 - read only (see _Building)
 
 
 def registries() -> dict[str, "Registry"]:
@@ -183,131 +104,10 @@ def registries() -> dict[str, "Registry"]:
     return dict(_registries)
 
 
-def join_path(path: str, name: str | int) -> str:
-    """The dotted spec path of ``name`` below ``path``: ``join_path("place", "crop_size")`` is
-    ``place.crop_size``, ``join_path("", "goal")`` is ``goal``, ``join_path("sizes", 1)`` is
-    ``sizes[1]``. Every error path of the library is built with it."""
-    if isinstance(name, int):
-        return f"{path}[{name}]"
-    return f"{path}.{name}" if path else name
-
-
-
 def current_path() -> str:
     """The dotted spec path of the component being built (``""`` outside a build), for the
     errors a constructor raises: ``SpecError(join_path(current_path(), "blocks"), ...)``."""
-    return _build_path.get()
-
-
-def _suggest(word: str, choices) -> str:
-    choices = sorted(choices)
-    close = difflib.get_close_matches(word, choices, n=1, cutoff=0.6)
-    hint = f"; did you mean {close[0]!r}?" if close else ""
-    return f"{hint} Valid choices: {', '.join(choices) if choices else '(none)'}"
-
-
-def _strip_annotated(annotation):
-    if typing.get_origin(annotation) is typing.Annotated:
-        args = typing.get_args(annotation)
-        return args[0], args[1:]
-    return annotation, ()
-
-
-def _type_name(annotation) -> str:
-    annotation, extras = _strip_annotated(annotation)
-    constraints = ", ".join(c.describe() for c in _constraints(extras))
-    if constraints:
-        return f"{_type_name(annotation)} ({constraints})"
-    if annotation is inspect.Parameter.empty:
-        return "any"
-    origin = typing.get_origin(annotation)
-    if origin is Literal:
-        return "one of " + ", ".join(repr(a) for a in typing.get_args(annotation))
-    if origin in (Union, types.UnionType):
-        return " | ".join(_type_name(a) for a in typing.get_args(annotation))
-    if annotation is type(None):
-        return "null"
-    if origin is not None:
-        args = ", ".join(_type_name(a) for a in typing.get_args(annotation) if a is not Ellipsis)
-        return f"{getattr(origin, '__name__', str(origin))}[{args}]"
-    return getattr(annotation, "__name__", str(annotation))
-
-
-def _check_value(value, annotation, path: str):
-    """Return the value (ints widened to float where a float is asked) or raise SpecError.
-
-    The type is checked first, then the constraint markers of the annotation."""
-    base, extras = _strip_annotated(annotation)
-    value = _check_type(value, base, path)
-    _check_constraints(value, extras, path)
-    return value
-
-
-def _check_type(value, annotation, path: str):
-    if annotation is inspect.Parameter.empty or annotation is Any:
-        return value
-    origin = typing.get_origin(annotation)
-    args = typing.get_args(annotation)
-    if origin is Literal:
-        if value in args and not (isinstance(value, bool) and not any(isinstance(a, bool) for a in args)):
-            return value
-        if isinstance(value, str):
-            raise SpecError(path, f"{value!r} is not a valid choice{_suggest(value, [str(a) for a in args])}")
-        raise SpecError(path, f"expected {_type_name(annotation)}, got {value!r}")
-    if origin in (Union, types.UnionType):
-        errors = []
-        for arg in args:
-            base, extras = _strip_annotated(arg)
-            try:
-                checked = _check_type(value, base, path)
-            except SpecError as err:
-                errors.append(err)
-                continue
-            _check_constraints(checked, extras, path)  # the type fits: its constraint is the problem
-            return checked
-        literal_errors = [e for e in errors if "valid choice" in e.message]
-        if literal_errors:
-            raise literal_errors[0]
-        raise SpecError(path, f"expected {_type_name(annotation)}, got {value!r}")
-    if annotation is type(None):
-        if value is None:
-            return None
-        raise SpecError(path, f"expected null, got {value!r}")
-    if annotation is bool:
-        if isinstance(value, bool):
-            return value
-        raise SpecError(path, f"expected bool, got {value!r}")
-    if annotation is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-        raise SpecError(path, f"expected int, got {value!r}")
-    if annotation is float:
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            return float(value)
-        raise SpecError(path, f"expected float, got {value!r}")
-    if annotation is str:
-        if isinstance(value, str):
-            return value
-        raise SpecError(path, f"expected str, got {value!r}")
-    if origin in (list, tuple) or annotation in (list, tuple):
-        if not isinstance(value, (list, tuple)):
-            raise SpecError(path, f"expected a list ({_type_name(annotation)}), got {value!r}")
-        if not args:
-            return list(value)
-        if origin is tuple and not (len(args) == 2 and args[1] is Ellipsis):
-            if len(value) != len(args):
-                raise SpecError(path, f"expected {len(args)} items ({_type_name(annotation)}), got {len(value)}")
-            return [_check_value(v, a, join_path(path, i)) for i, (v, a) in enumerate(zip(value, args))]
-        return [_check_value(v, args[0], join_path(path, i)) for i, v in enumerate(value)]
-    if origin is dict or annotation is dict:
-        if not isinstance(value, dict):
-            raise SpecError(path, f"expected a mapping, got {value!r}")
-        return dict(value)
-    if isinstance(annotation, type):
-        if isinstance(value, annotation):
-            return value
-        raise SpecError(path, f"expected {annotation.__name__}, got {value!r}")
-    return value
+    return _building.get().path
 
 
 class Registry:
@@ -348,7 +148,7 @@ class Registry:
             return self._entries[name]
         except KeyError:
             raise SpecError(
-                join_path(path, "type"), f"unknown {self.role} type {name!r}{_suggest(name, self._entries)}"
+                join_path(path, "type"), f"unknown {self.role} type {name!r}{suggest(name, self._entries)}"
             ) from None
 
     # -- schema -------------------------------------------------------------------------------
@@ -376,7 +176,7 @@ class Registry:
             if param.kind is not param.KEYWORD_ONLY:
                 raise TypeError(f"{cls.__name__}: constructor argument {pname!r} must be keyword-only")
             annotation = hints.get(pname, param.annotation)
-            _, extras = _strip_annotated(annotation)
+            _, extras = strip_annotated(annotation)
             child = next((e for e in extras if isinstance(e, Child)), None)
             derived = any(e is DERIVED for e in extras)
             required = param.default is inspect.Parameter.empty
@@ -412,7 +212,7 @@ class Registry:
             if key not in options:
                 raise SpecError(
                     join_path(path, key),
-                    f"{node['type']!r} has no option {key!r}{_suggest(key, settable)}",
+                    f"{node['type']!r} has no option {key!r}{suggest(key, settable)}",
                 )
             if options[key].derived:
                 raise SpecError(
@@ -432,14 +232,14 @@ class Registry:
                 value = opt.default
             if opt.child is not None:
                 if value is None:
-                    base, _ = _strip_annotated(opt.annotation)
+                    base, _ = strip_annotated(opt.annotation)
                     if typing.get_origin(base) not in (Union, types.UnionType) or type(None) not in typing.get_args(base):
                         raise SpecError(opath, f"a {opt.child.role} spec is required here")
                     resolved[oname] = None
                 else:
                     resolved[oname] = _registries[opt.child.role]._validate(value, opath, seen)
             else:
-                resolved[oname] = _check_value(value, opt.annotation, opath)
+                resolved[oname] = check_value(value, opt.annotation, opath)
         hook = getattr(cls, "validate_spec", None)
         if hook is not None:
             hook(resolved, path)
@@ -459,9 +259,9 @@ class Registry:
         """
         if node is None or not isinstance(node, dict):
             return node
-        parent = _build_path.get()
-        path = _spec_paths.get().get(id(node)) or (join_path(parent, name) if name else parent)
-        known = _validated.get().get(id(node))
+        building = _building.get()
+        path = building.spec_paths.get(id(node)) or (join_path(building.path, name) if name else building.path)
+        known = building.validated.get(id(node))
         seen: dict[int, tuple[dict, str]] = {}
         if known is not None and known[0] is node and known[1] == self.role:
             resolved = node
@@ -485,16 +285,12 @@ class Registry:
                 _check_derived(v, options[k], join_path(path, k), resolved["type"])
             kwargs[k] = v
         nodes = {id(v): join_path(path, k) for k, v in kwargs.items() if k in resolved and isinstance(v, dict)}
-        token = _build_path.set(path)
-        paths_token = _spec_paths.set({**_spec_paths.get(), **nodes})
-        validated_token = _validated.set({**_validated.get(), **seen}) if seen else None
+        token = _building.set(replace(building, path=path, spec_paths={**building.spec_paths, **nodes},
+                                      validated={**building.validated, **seen} if seen else building.validated))
         try:
             obj = cls(**kwargs)
         finally:
-            if validated_token is not None:
-                _validated.reset(validated_token)
-            _spec_paths.reset(paths_token)
-            _build_path.reset(token)
+            _building.reset(token)
         try:
             obj.spec = resolved
         except AttributeError:  # pragma: no cover - objects without a __dict__
@@ -505,12 +301,12 @@ class Registry:
         return f"Registry({self.role!r}, {len(self._entries)} entries)"
 
 
-def _check_derived(value: Any, option: Option, path: str, type_name: str) -> None:
-    _, extras = _strip_annotated(option.annotation)
+def _check_derived(value: Any, option: Option, path: str, component: str) -> None:
+    _, extras = strip_annotated(option.annotation)
     try:
-        _check_constraints(value, extras, path)
+        check_constraints(value, extras, path)
     except SpecError as err:
-        raise SpecError(path, f"{err.message} (a value the parent of {type_name!r} derives from the spec)") from None
+        raise SpecError(path, f"{err.message} (a value the parent of {component!r} derives from the spec)") from None
 
 
 def _differs(a: Any, b: Any) -> bool:

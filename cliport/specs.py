@@ -23,7 +23,7 @@ from typing import Any, Iterable, Mapping
 import yaml
 
 from cliport.io import load_yaml, loads_json_strict
-from cliport.registry import SpecError, _suggest
+from cliport.registry import SpecError, suggest as _suggest
 
 PRESET_PACKAGE = "cliport.presets"
 

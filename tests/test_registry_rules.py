@@ -61,7 +61,7 @@ def test_declared_constraints_are_checked_at_the_option_path(item, path, words):
 
 def test_null_passes_an_optional_constraint_and_the_schema_describes_constraints():
     assert OWNERS.validate({"type": "owner", "item": {"type": "sized"}})["item"]["scale"] is None
-    from cliport.registry import _type_name
+    from cliport.schema import type_name as _type_name
 
     assert _type_name(ITEMS.options("sized")["size"].annotation) == "int (>= 16, multiple of 16)"
 

@@ -203,7 +203,7 @@ class NeedsFile:
         if weights == "missing":
             from cliport import registry
 
-            raise FileNotFoundError(f"{registry._build_path.get()}.weights: file not available")
+            raise FileNotFoundError(f"{registry.current_path()}.weights: file not available")
 
 
 @HOLDERS.register("holder")
