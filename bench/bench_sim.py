@@ -97,7 +97,7 @@ def bench_task(task_id: str, episodes: int, renderer: str, seed0: int) -> dict:
         render_s, render_c = (time.perf_counter() - t0) / n_render, (time.process_time() - c0) / n_render
         t0, c0 = time.perf_counter(), time.process_time()
         for _ in range(n_render):
-            env._true_image = None
+            env.observer.moved()
             env.get_true_image()
         oracle_view_s, oracle_view_c = (time.perf_counter() - t0) / n_render, (time.process_time() - c0) / n_render
         mean = lambda xs: round(sum(xs) / max(1, len(xs)), 4)  # noqa: E731

@@ -14,7 +14,8 @@ from cliport.io import quiet_simulator_import
 quiet_simulator_import()  # pybullet's C code prints its build date on import
 
 from . import assets
-from .environment import DEFAULT_RENDERER, RENDERERS, CliportEnv, default_renderer, pixel_action, pose_to_action
+from .environment import CliportEnv, pixel_action, pose_to_action
+from .renderers import DEFAULT_RENDERER, RENDERERS, default_renderer
 from .task import ALL_COLORS, COLORS, EVAL_COLORS, TRAIN_COLORS, Goal, SceneError, Task, split_colors
 from .tasks import get_task, list_tasks, register
 

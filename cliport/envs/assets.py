@@ -25,6 +25,7 @@ import hashlib
 import math
 import os
 import threading
+import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Callable, Mapping
 
@@ -562,3 +563,48 @@ def zone(size_x: float, size_y: float) -> str:
     """Path of a visual-only green square outline of the given outer size (6 mm lines, 1 mm
     tall on z = 0, like the ``zone`` asset)."""
     return fill_template("zone-sized", DIM=(size_x, size_y), EDGE=(size_x / 2 - 0.003, size_y / 2 - 0.003))
+
+
+def distinct_meshes(urdf: str, scale: float, drawn: dict) -> str:
+    """The URDF to load for ``urdf`` at ``globalScaling`` ``scale``: ``urdf`` itself, unless
+    one of its visual mesh files was already loaded in this scene at another scale (mesh
+    scale times ``globalScaling``). The EGL renderer plugin draws every body of one mesh
+    file name at the scale of the first one loaded (until ``resetSimulation``), so such a
+    mesh is named by another spelling of its path (``dir/./name``, ``dir/././name``, ...:
+    the same file, so relative ``mtllib`` and texture references still resolve) in a copy of
+    the URDF written to the asset cache. TinyRenderer and the physics read the same files.
+    ``drawn`` maps each mesh spelling loaded in the scene to its size (updated here; a scene
+    starts with an empty one)."""
+    try:
+        root = ET.parse(urdf).getroot()
+    except (OSError, ET.ParseError):
+        return urdf  # let PyBullet report it
+    base = os.path.dirname(os.path.abspath(urdf))
+    changed = False
+    for visual in root.iter("visual"):
+        for mesh in visual.iter("mesh"):
+            name = mesh.get("filename")
+            if not name:
+                continue
+            path = name if os.path.isabs(name) else os.path.join(base, name)
+            try:
+                size = tuple(float(x) * scale for x in (mesh.get("scale") or "1 1 1").split())
+            except ValueError:
+                continue
+            folder, leaf = os.path.split(path)
+            spelling, k = path, 0
+            while drawn.setdefault(spelling, size) != size:
+                k += 1
+                spelling = folder + "/." * k + "/" + leaf
+            if k:
+                mesh.set("filename", spelling)
+                changed = True
+    if not changed:
+        return urdf
+    # the copy lives in another folder: every other relative file name becomes absolute
+    for node in root.iter():
+        name = node.get("filename")
+        if name and not os.path.isabs(name):
+            node.set("filename", os.path.join(base, name))
+    stem = "scaled-" + os.path.splitext(os.path.basename(urdf))[0]
+    return derived_urdf(stem, ET.tostring(root, encoding="unicode"))

@@ -8,12 +8,7 @@ push) given as world poses.
 """
 from __future__ import annotations
 
-import atexit
-import contextlib
-import importlib.util
 import math
-import os
-import xml.etree.ElementTree as ET
 from typing import Any
 
 import gymnasium as gym
@@ -22,8 +17,10 @@ import pybullet
 from gymnasium import spaces
 from pybullet_utils import bullet_client
 
-from ..geometry import BOUNDS, IMAGE_SHAPE, TASK_BOUNDS, pixel_pose, quat_from_yaw
-from . import assets, cameras, footprint, heightmap
+from ..geometry import BOUNDS, IMAGE_SHAPE, pixel_pose, quat_from_yaw
+from . import assets, renderers
+from .observer import Observer
+from .renderers import RENDERERS, default_renderer
 from .grippers import END_EFFECTORS, TOOL_MOUNTS, robot_urdf
 from .primitives import PRIMITIVES
 from .robot import UR5
@@ -34,56 +31,6 @@ POSITION_LOW = np.array([BOUNDS[0, 0], BOUNDS[1, 0], BOUNDS[2, 0]], dtype=np.flo
 POSITION_HIGH = np.array([BOUNDS[0, 1], BOUNDS[1, 1], BOUNDS[2, 1]], dtype=np.float32)
 ACTION_LOW = np.append(POSITION_LOW, -YAW_LIMIT).astype(np.float32)
 ACTION_HIGH = np.append(POSITION_HIGH, YAW_LIMIT).astype(np.float32)
-RENDERERS = ("auto", "egl", "tiny")
-#: The renderer when none is named: TinyRenderer, whose images are the original benchmark's (the
-#: original asked for the hardware renderer without loading the EGL plugin, so PyBullet drew
-#: with TinyRenderer). EGL renders about 5x faster per observation but shades objects differently, and none of its
-#: lighting options but the light direction changes its images (bench/bench_renderers.py,
-#: docs/deviations.md "Renderer"), so it is a speed option a user names.
-DEFAULT_RENDERER = "tiny"
-#: Environment variable that names the renderer for environments built without one (e.g. a
-#: whole test run or a cluster job on EGL); an explicit ``renderer`` argument wins over it.
-RENDERER_VARIABLE = "CLIPORT_RENDERER"
-
-
-def default_renderer() -> str:
-    """The renderer of an environment built without one: ``$CLIPORT_RENDERER`` when it is set,
-    else :data:`DEFAULT_RENDERER` ('tiny', the original benchmark's images)."""
-    choice = os.environ.get(RENDERER_VARIABLE, "").strip() or DEFAULT_RENDERER
-    if choice not in RENDERERS:
-        raise ValueError(f"environment variable {RENDERER_VARIABLE}={choice!r}: must be one of {RENDERERS}")
-    return choice
-
-# The EGL plugin keeps process-wide state: disconnecting one client that loaded it breaks
-# rendering in every other such client. A closed environment's client is therefore emptied
-# and kept until the last EGL client of the process closes, and then they all disconnect.
-_EGL_OPEN: set[int] = set()
-_EGL_DEFERRED: list = []
-#: The clients of every environment that loaded the EGL plugin and is not yet closed (by env id).
-_EGL_CLIENTS: dict[int, Any] = {}
-
-
-@atexit.register
-def _close_egl_clients() -> None:
-    """Disconnect what is left of the EGL clients at exit, quietly: left to PyBullet's own
-    clean-up, every process ended by printing "Destroy EGL OpenGL window."."""
-    for client in _EGL_DEFERRED + list(_EGL_CLIENTS.values()):
-        _disconnect(client)
-    _EGL_DEFERRED.clear()
-    _EGL_CLIENTS.clear()
-    _EGL_OPEN.clear()
-
-
-@contextlib.contextmanager
-def _quiet_stdout():
-    """Silence C-level prints on stdout and stderr (PyBullet and its EGL plugin announce
-    themselves there, in the middle of progress bars)."""
-    from ..io import quiet_native_output
-
-    with quiet_native_output():
-        yield
-
-
 def pose_to_action(pose0, pose1) -> dict[str, np.ndarray]:
     """World poses ``(position, quaternion xyzw)`` -> action dict ``{"pick", "place"}``."""
     from ..geometry import yaw_from_quat
@@ -185,12 +132,10 @@ class CliportEnv(gym.Env):
                 "place": spaces.Box(ACTION_LOW, ACTION_HIGH, dtype=np.float32),
             }
         )
-        with _quiet_stdout():  # "argv[0]="
+        with renderers.quiet_stdout():  # "argv[0]="
             self.client = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
-        self.renderer, self._render_flag = self._load_renderer(renderer)
-        # back-projection follows where this renderer samples its pixels
-        self.cameras = tuple(cameras.for_renderer(cam, self.renderer) for cam in cameras.REALSENSE_D415)
-        self.oracle_camera = cameras.for_renderer(cameras.ORACLE, self.renderer)
+        self.renderer, flag = renderers.load(self.client, renderer, id(self))
+        self.observer = Observer(self.client, self.renderer, flag)
         self.robot: UR5 | None = None
         self.ee = None
         self.obj_ids: dict[str, list[int]] = {"fixed": [], "rigid": [], "deformable": []}
@@ -201,10 +146,6 @@ class CliportEnv(gym.Env):
         self.seed_used: int | None = None
         self._rng: np.random.Generator | None = None
         self._oracle_rng: np.random.Generator | None = None
-        self._last_obs = None
-        self._last_cameras = None
-        self._true_image = None
-        self._footprints: dict[int, tuple] = {}
         self._sources: dict[int, tuple[str, float]] = {}
         self._failure = None
         self._closed = False
@@ -216,24 +157,6 @@ class CliportEnv(gym.Env):
 
     # -- set-up -------------------------------------------------------------------------------
 
-    def _load_renderer(self, choice: str):
-        if choice in ("auto", "egl"):
-            plugin = None
-            spec = importlib.util.find_spec("eglRenderer")
-            if spec is not None and spec.origin:
-                with _quiet_stdout():
-                    plugin = self.client.loadPlugin(spec.origin, "_eglRendererPlugin")
-                    if plugin is not None and plugin >= 0:  # the first two renders print the GL vendor
-                        for _ in range(2):
-                            self.client.getCameraImage(1, 1, renderer=pybullet.ER_BULLET_HARDWARE_OPENGL)
-            if plugin is not None and plugin >= 0:
-                _EGL_OPEN.add(id(self))
-                _EGL_CLIENTS[id(self)] = self.client
-                return "egl", pybullet.ER_BULLET_HARDWARE_OPENGL
-            if choice == "egl":
-                raise RuntimeError("the EGL renderer plugin of the pybullet wheel could not be loaded")
-        return "tiny", pybullet.ER_TINY_RENDERER
-
     def _build_scene(self, rng: np.random.Generator) -> None:
         c = self.client
         c.resetSimulation()
@@ -243,8 +166,7 @@ class CliportEnv(gym.Env):
         self.obj_ids = {"fixed": [], "rigid": [], "deformable": []}
         self.object_sizes = {}
         self.object_colors = {}
-        self._true_image = None
-        self._footprints = {}
+        self.observer.new_scene()
         self._sources = {}
         self._drawn_meshes = {}
         self.plane_id = c.loadURDF(assets.path("plane"), [0, 0, -0.001], useFixedBase=True)
@@ -267,7 +189,7 @@ class CliportEnv(gym.Env):
             raise ValueError(f"object category must be one of {sorted(self.obj_ids)}, got {category!r}")
         pos, rot = pose
         body = self.client.loadURDF(
-            self._distinct_meshes(str(urdf), float(scale)), [float(x) for x in pos], [float(x) for x in rot],
+            assets.distinct_meshes(str(urdf), float(scale), self._drawn_meshes), [float(x) for x in pos], [float(x) for x in rot],
             useFixedBase=category == "fixed", globalScaling=scale,
         )
         if color is not None:
@@ -276,51 +198,8 @@ class CliportEnv(gym.Env):
         self.obj_ids[category].append(body)
         if size is not None:
             self.object_sizes[body] = tuple(float(s) for s in size)
-        self._true_image = None
+        self.observer.moved()
         return body
-
-    def _distinct_meshes(self, urdf: str, scale: float) -> str:
-        """The URDF to load for ``urdf`` at ``globalScaling`` ``scale``: ``urdf`` itself, unless
-        one of its visual mesh files was already loaded in this scene at another scale (mesh
-        scale times ``globalScaling``). The EGL renderer plugin draws every body of one mesh
-        file name at the scale of the first one loaded (until ``resetSimulation``), so such a
-        mesh is named by another spelling of its path (``dir/./name``, ``dir/././name``, ...:
-        the same file, so relative ``mtllib`` and texture references still resolve) in a copy of
-        the URDF written to the asset cache. TinyRenderer and the physics read the same files."""
-        try:
-            root = ET.parse(urdf).getroot()
-        except (OSError, ET.ParseError):
-            return urdf  # let PyBullet report it
-        base = os.path.dirname(os.path.abspath(urdf))
-        drawn = self._drawn_meshes
-        changed = False
-        for visual in root.iter("visual"):
-            for mesh in visual.iter("mesh"):
-                name = mesh.get("filename")
-                if not name:
-                    continue
-                path = name if os.path.isabs(name) else os.path.join(base, name)
-                try:
-                    size = tuple(float(x) * scale for x in (mesh.get("scale") or "1 1 1").split())
-                except ValueError:
-                    continue
-                folder, leaf = os.path.split(path)
-                spelling, k = path, 0
-                while drawn.setdefault(spelling, size) != size:
-                    k += 1
-                    spelling = folder + "/." * k + "/" + leaf
-                if k:
-                    mesh.set("filename", spelling)
-                    changed = True
-        if not changed:
-            return urdf
-        # the copy lives in another folder: every other relative file name becomes absolute
-        for node in root.iter():
-            name = node.get("filename")
-            if name and not os.path.isabs(name):
-                node.set("filename", os.path.join(base, name))
-        stem = "scaled-" + os.path.splitext(os.path.basename(urdf))[0]
-        return assets.derived_urdf(stem, ET.tostring(root, encoding="unicode"))
 
     def set_color(self, body: int, color) -> None:
         """Recolor every visual shape of ``body`` (RGB or RGBA, 0..1); remembered in
@@ -340,7 +219,7 @@ class CliportEnv(gym.Env):
     def sim_step(self) -> None:
         self.client.stepSimulation()
         self.sim_steps += 1
-        self._true_image = None
+        self.observer.moved()
 
     def step_simulation(self, n: int) -> None:
         for _ in range(int(n)):
@@ -366,54 +245,38 @@ class CliportEnv(gym.Env):
             self.sim_step()
         return self.is_static()
 
+    @property
+    def cameras(self):
+        """The three D415 cameras, as this renderer samples them (see :class:`Observer`)."""
+        return self.observer.cameras
+
+    @property
+    def oracle_camera(self):
+        return self.observer.oracle_camera
+
     def get_true_image(self):
         """Privileged top-down view (E.7): ``(color uint8, height float32, mask int32)`` over
-        the task bounds, from the oracle camera; ``mask`` holds body ids (cells no point
-        reaches hold 0)."""
-        if self._true_image is None:
-            color, depth, seg = cameras.render(self.client, self.oracle_camera, self._render_flag)
-            points = heightmap.world_points(depth, self.oracle_camera)
-            channels = np.concatenate([color.astype(np.int32), seg[..., None]], axis=-1)
-            height, values, _ = heightmap.reconstruct(points, channels, TASK_BOUNDS)
-            self._true_image = (values[..., :3].astype(np.uint8), height, values[..., 3].astype(np.int32))
-        return self._true_image
+        the task bounds (:meth:`Observer.true_image`)."""
+        return self.observer.true_image()
 
     def footprint(self, body: int) -> np.ndarray:
         """bool [320, 160] over the task bounds: the cells under ``body``'s visual shapes at its
         current pose, computed from its geometry (``footprint.body_footprint``), never from a
         rendering, so it is the same under every renderer."""
-        pose = self.client.getBasePositionAndOrientation(body)
-        key = (tuple(pose[0]), tuple(pose[1]))
-        cached = self._footprints.get(body)
-        if cached is None or cached[0] != key or self.client.getNumJoints(body) > 0:
-            urdf, scale = self._sources.get(body, (None, 1.0))
-            cached = (key, footprint.body_footprint(self.client, body, TASK_BOUNDS, urdf=urdf, scale=scale))
-            self._footprints[body] = cached
-        return cached[1]
+        return self.observer.footprint(body, self._sources.get(body, (None, 1.0)))
 
     def occupied_cells(self) -> np.ndarray:
         """bool [320, 160]: the cells under any object of the scene (see ``footprint``)."""
-        out = np.zeros(IMAGE_SHAPE, dtype=bool)
-        for body in self.all_object_ids():
-            out |= self.footprint(body)
-        return out
+        return self.observer.occupied_cells(self.all_object_ids(), self._sources)
 
     # -- observations ------------------------------------------------------------------------------
 
     def render_cameras(self) -> list[dict[str, Any]]:
         """Raw images of the three D415 cameras: ``[{name, color, depth, segmentation}]``."""
-        out = []
-        for cam in self.cameras:
-            color, depth, seg = cameras.render(self.client, cam, self._render_flag, rng=self._rng)
-            out.append({"name": cam.name, "color": color, "depth": depth, "segmentation": seg})
-        return out
+        return self.observer.render_cameras(self._rng)
 
     def _observe(self):
-        images = self.render_cameras()
-        color, height = heightmap.fused_heightmap([(im["color"], im["depth"]) for im in images], self.cameras)
-        self._last_cameras = images
-        self._last_obs = {"color": color, "height": height}
-        return self._last_obs
+        return self.observer.observe(self._rng)
 
     def _objects(self) -> dict[int, tuple]:
         out = {}
@@ -441,11 +304,12 @@ class CliportEnv(gym.Env):
             "sim_steps": int(self.sim_steps),
             "objects": self._objects(),
         }
-        if self.record_cameras and self._last_cameras is not None:
+        shots = self.observer.last_cameras
+        if self.record_cameras and shots is not None:
             info["cameras"] = {
-                "names": [im["name"] for im in self._last_cameras],
-                "color": np.stack([im["color"] for im in self._last_cameras]),
-                "depth": np.stack([im["depth"] for im in self._last_cameras]),
+                "names": [im["name"] for im in shots],
+                "color": np.stack([im["color"] for im in shots]),
+                "depth": np.stack([im["depth"] for im in shots]),
             }
         info.update(extra)
         return info
@@ -573,29 +437,14 @@ class CliportEnv(gym.Env):
         self._check_open()
         if self.render_mode is None:
             return None
-        color, _, _ = cameras.render(self.client, self.cameras[0], self._render_flag, segmentation=False)
-        return color
+        return self.observer.front_frame()
 
     def close(self) -> None:
         if self._closed:
             return
         self._closed = True
         self.robot = self.ee = None
-        if self.renderer != "egl":
-            _disconnect(self.client)
-            return
-        _EGL_OPEN.discard(id(self))
-        _EGL_CLIENTS.pop(id(self), None)
-        if _EGL_OPEN:
-            try:
-                self.client.resetSimulation()
-            except Exception:
-                pass
-            _EGL_DEFERRED.append(self.client)
-            return
-        for client in _EGL_DEFERRED + [self.client]:
-            _disconnect(client)
-        _EGL_DEFERRED.clear()
+        renderers.release(self.client, self.renderer, id(self))
 
     def _check_open(self):
         if self._closed:
@@ -606,13 +455,3 @@ class CliportEnv(gym.Env):
             self.close()
         except Exception:
             pass
-
-
-def _disconnect(client) -> None:
-    try:
-        with _quiet_stdout():  # "Destroy EGL OpenGL window."
-            client.disconnect()
-    except Exception:
-        pass
-
-
