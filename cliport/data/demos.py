@@ -564,6 +564,146 @@ def _check_manifest(folder: _Folder, cameras: bool, env_options: dict, n: int) -
     return {"renderer": old.get("renderer"), "physics": old.get("physics"), "camera_config": old.get("camera_config")}
 
 
+class _Generation:
+    """One call of :func:`generate`: the folder's decided seeds, the seeds in flight, the
+    manifest and the progress bar. Each result goes through :meth:`record`, then
+    :meth:`advance` rescans the seed order (first ``n`` successes, first undecided index,
+    failure limits) and rewrites the manifest, so an interrupted run resumes from the files."""
+
+    def __init__(self, path: Path, task: str, split: str, n: int, *, cameras: bool, env_options: dict,
+                 limits: tuple[int, int], max_actions: int | None, progress: bool):
+        self.path, self.task, self.split, self.n = path, task, split, n
+        self.cameras, self.env_options, self.limits, self.max_actions = cameras, env_options, limits, max_actions
+        self.folder = _Folder(path, task, split)
+        try:
+            self.desc = _check_manifest(self.folder, cameras, env_options, n)
+        except BaseException:
+            self.folder.close()
+            raise
+        for s in self.folder.successes.values():
+            for key in ("renderer", "physics"):
+                if self.desc.get(key) is None and s.get(key) is not None:
+                    self.desc[key] = s[key]
+        self.before = set(self.folder.successes)
+        self.pending: list[int] = []  # in flight
+        self.attempted: list[int] = []  # in the order their results arrived
+        self.chosen, self.next_k, self.error = _scan_prefix(self.folder, n, *limits)
+        self.bar = None
+        if progress:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=n, initial=len(self.chosen), desc=f"{task}-{split}", unit="ep", dynamic_ncols=True)
+
+    @property
+    def complete(self) -> bool:
+        return self.next_k == -1
+
+    def attempt(self, seed: int) -> dict:
+        """Run ``seed`` in this process (the worker state is set up by the caller)."""
+        return _attempt(seed, str(self.path), self.cameras, self.max_actions)
+
+    def next_seeds(self, limit: int) -> list[int]:
+        """Up to ``limit`` undecided seeds not in flight, from the first undecided index on."""
+        seeds, k = [], max(self.next_k, 0)
+        while len(seeds) < limit:
+            try:
+                s = split_seed(self.split, k)
+            except GenerationError:
+                break
+            if not self.folder.decided(s) and s not in self.pending:
+                seeds.append(s)
+            k += 1
+        return seeds
+
+    def record(self, res: dict) -> None:
+        """Keep one attempt's result: a success joins the folder's episodes, a failure its log.
+        A result rendered or simulated otherwise than the dataset so far is an error."""
+        for key, what, remedy in (("renderer", "rendered with", "the same renderer option"),
+                                  ("physics", "simulated with physics", "the same env options")):
+            got, have = res.get(key), self.desc.get(key)
+            if got is not None and have is not None and got != have:
+                raise GenerationError(
+                    f"{self.path}: seed {res['seed']} was {what} {got!r} but the dataset uses {have!r}; "
+                    f"{'renderers' if key == 'renderer' else 'physics options'} must not be mixed within a dataset "
+                    f"(pass {remedy}, or use another --data root)")
+        if res["success"]:
+            self.folder.successes[res["seed"]] = res
+            for key in ("renderer", "physics", "camera_config"):
+                if self.desc.get(key) is None and res.get(key) is not None:
+                    self.desc[key] = res[key]
+        else:
+            self.folder.add_failure(res)
+        self.attempted.append(res["seed"])
+
+    def advance(self) -> None:
+        """Rescan the seed order and rewrite the (incomplete) manifest after new results."""
+        self.chosen, self.next_k, self.error = _scan_prefix(self.folder, self.n, *self.limits)
+        _write_manifest(self.folder, self.chosen, self.n, False, self.cameras, self.env_options, self.desc)
+        if self.bar is not None:
+            self.bar.n = len(self.chosen)
+            self.bar.set_postfix(failures=len(self.folder.failures), refresh=False)
+            self.bar.refresh()
+
+    def run(self, start, slots: int) -> None:
+        """Attempt seeds until ``n`` successes or a failure limit, ``slots`` at a time.
+        ``start(seed)`` returns the result (run inline) or a future of it (a pool's)."""
+        from cliport import backends
+
+        futures: dict = {}
+
+        with backends.cancelling(futures):
+            while True:
+                if self.error is None and not self.complete:
+                    for s in self.next_seeds(slots - len(futures)):
+                        result = start(s)
+                        if not isinstance(result, cf.Future):  # ran inline
+                            done = cf.Future()
+                            done.set_result(result)
+                            result = done
+                        futures[result] = s
+                        self.pending.append(s)
+                if not futures:
+                    break
+                done, _ = cf.wait(futures, return_when=cf.FIRST_COMPLETED)
+                for fut in done:
+                    self.pending.remove(futures.pop(fut))
+                    self.record(fut.result())
+                self.advance()
+                if self.error is not None or self.complete:
+                    # stop scheduling; let in-flight attempts finish (they are cheap to keep)
+                    for fut in list(futures):
+                        if fut.cancel():
+                            self.pending.remove(futures.pop(fut))
+
+    def finish(self) -> GenerationReport:
+        """Write the final manifest (dropping successes beyond the ``n``-th) and report; raises
+        when a failure limit was hit."""
+        folder = self.folder
+        chosen, next_k, error = _scan_prefix(folder, self.n, *self.limits)
+        complete = next_k == -1
+        if complete:
+            keep = set(chosen)
+            for seed in sorted(set(folder.successes) - keep):
+                if seed > chosen[-1]:
+                    (self.path / folder.successes[seed]["file"]).unlink(missing_ok=True)
+                    del folder.successes[seed]
+                else:  # pragma: no cover - a success below the n-th that is not chosen cannot happen
+                    raise GenerationError(f"{self.path}: internal inconsistency at seed {seed}")
+        _write_manifest(folder, chosen, self.n, complete, self.cameras, self.env_options, self.desc)
+        if error is not None:
+            raise GenerationError(error)
+        if not complete:  # pragma: no cover - only reachable if seeds ran out without an error
+            raise GenerationError(f"{self.path}: generation stopped with {len(chosen)} of {self.n} episodes")
+        return GenerationReport(path=self.path, task=self.task, split=self.split, n_episodes=len(chosen),
+                                n_new=sum(1 for s in chosen if s not in self.before), n_failures=len(folder.failures),
+                                n_attempts=len(self.attempted), seeds=list(chosen), attempted=list(self.attempted))
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+        self.folder.close()
+
+
 # --------------------------------------------------------------------------------------------
 # Driver
 
@@ -608,148 +748,29 @@ def generate(
     if cameras and env_factory is None:
         env_options.setdefault("record_cameras", True)
     max_total = max_failures if max_failures is not None else max(100, 2 * n)
-    path = dataset_dir(out, task, split)
-    folder = _Folder(path, task, split)
+    run = _Generation(dataset_dir(out, task, split), task, split, n, cameras=cameras, env_options=env_options,
+                      limits=(max_consecutive_failures, max_total), max_actions=max_actions, progress=progress)
     try:
-        desc = _check_manifest(folder, cameras, env_options, n)
-        for s in folder.successes.values():
-            for key in ("renderer", "physics"):
-                if desc.get(key) is None and s.get(key) is not None:
-                    desc[key] = s[key]
-        before = set(folder.successes)
-
-        chosen, next_k, error = _scan_prefix(folder, n, max_consecutive_failures, max_total)
-        bar = None
-        if progress:
-            from tqdm import tqdm
-
-            bar = tqdm(total=n, initial=len(chosen), desc=f"{task}-{split}", unit="ep", dynamic_ncols=True)
-
-        def update_bar():
-            if bar is not None:
-                bar.n = len(chosen)
-                bar.set_postfix(failures=len(folder.failures), refresh=False)
-                bar.refresh()
-
-        def record(res: dict) -> None:
-            got = res.get("renderer")
-            if got is not None and desc.get("renderer") is not None and got != desc["renderer"]:
-                raise GenerationError(
-                    f"{path}: seed {res['seed']} was rendered with {got!r} but the dataset uses {desc['renderer']!r}; "
-                    "renderers must not be mixed within a dataset (pass the same renderer option, or use another --data root)"
-                )
-            got = res.get("physics")
-            if got is not None and desc.get("physics") is not None and got != desc["physics"]:
-                raise GenerationError(
-                    f"{path}: seed {res['seed']} was simulated with physics {got!r} but the dataset uses "
-                    f"{desc['physics']!r}; physics options must not be mixed within a dataset "
-                    "(pass the same env options, or use another --data root)"
-                )
-            if res["success"]:
-                folder.successes[res["seed"]] = res
-                for key in ("renderer", "physics", "camera_config"):
-                    if desc.get(key) is None and res.get(key) is not None:
-                        desc[key] = res[key]
-            else:
-                folder.add_failure(res)
-
-        sys_path = list(sys.path)
-        pending_seeds: list[int] = []
-
-        def next_seeds(limit: int) -> list[int]:
-            """Up to ``limit`` undecided, not in-flight seeds from the first undecided index on."""
-            seeds, k = [], max(next_k, 0)
-            while len(seeds) < limit:
+        if run.error is None and not run.complete:
+            if workers == 1 and backend == "local":
+                _worker_init(task, split, env_factory, env_options, [], own_process=False)
                 try:
-                    s = split_seed(split, k)
-                except GenerationError:
-                    break
-                if not folder.decided(s) and s not in pending_seeds:
-                    seeds.append(s)
-                k += 1
-            return seeds
+                    run.run(run.attempt, 1)
+                finally:
+                    env = _WORKER.get("env")
+                    if env is not None and hasattr(env, "close"):
+                        env.close()
+                    _WORKER.clear()
+            else:
+                from cliport import backends
 
-        attempted: list[int] = []
-        try:
-            if error is None and next_k != -1:
-                if workers == 1 and backend == "local":
-                    _worker_init(task, split, env_factory, env_options, [], own_process=False)
-                    try:
-                        while error is None and next_k != -1:
-                            (seed,) = next_seeds(1) or (None,)
-                            if seed is None:
-                                break
-                            record(_attempt(seed, str(path), cameras, max_actions))
-                            attempted.append(seed)
-                            chosen, next_k, error = _scan_prefix(folder, n, max_consecutive_failures, max_total)
-                            _write_manifest(folder, chosen, n, False, cameras, env_options, desc)
-                            update_bar()
-                    finally:
-                        env = _WORKER.get("env")
-                        if env is not None and hasattr(env, "close"):
-                            env.close()
-                        _WORKER.clear()
-                else:
-                    from cliport import backends
-
-                    parent = os.getpid() if backends.watches_parent(backend) else None
-                    with backends.executor(
-                        backend, workers, mp_context=multiprocessing.get_context("spawn"), address=address,
-                        max_retries=max_retries, initializer=_worker_init,
-                        initargs=(task, split, env_factory, env_options, sys_path, True, parent),
-                    ) as pool:
-                        futures: dict[cf.Future, int] = {}
-                        with backends.cancelling(futures):
-                            while True:
-                                if error is None and next_k != -1:
-                                    for s in next_seeds(workers - len(futures)):
-                                        futures[pool.submit(_attempt, s, str(path), cameras, max_actions)] = s
-                                        pending_seeds.append(s)
-                                if not futures:
-                                    break
-                                done, _ = cf.wait(futures, return_when=cf.FIRST_COMPLETED)
-                                for fut in done:
-                                    s = futures.pop(fut)
-                                    pending_seeds.remove(s)
-                                    record(fut.result())
-                                    attempted.append(s)
-                                chosen, next_k, error = _scan_prefix(folder, n, max_consecutive_failures, max_total)
-                                _write_manifest(folder, chosen, n, False, cameras, env_options, desc)
-                                update_bar()
-                                if error is not None or next_k == -1:
-                                    # stop scheduling; let in-flight attempts finish (they are cheap to keep)
-                                    for fut in list(futures):
-                                        if fut.cancel():
-                                            pending_seeds.remove(futures.pop(fut))
-        finally:
-            if bar is not None:
-                bar.close()
-
-        chosen, next_k, error = _scan_prefix(folder, n, max_consecutive_failures, max_total)
-        complete = next_k == -1
-        if complete:
-            keep = set(chosen)
-            for seed in sorted(set(folder.successes) - keep):
-                if seed > chosen[-1]:
-                    (path / folder.successes[seed]["file"]).unlink(missing_ok=True)
-                    del folder.successes[seed]
-                else:  # pragma: no cover - a success below the n-th that is not chosen cannot happen
-                    raise GenerationError(f"{path}: internal inconsistency at seed {seed}")
-        _write_manifest(folder, chosen, n, complete, cameras, env_options, desc)
-        if error is not None:
-            raise GenerationError(error)
-        if not complete:  # pragma: no cover - only reachable if seeds ran out without an error
-            raise GenerationError(f"{path}: generation stopped with {len(chosen)} of {n} episodes")
-        return GenerationReport(
-            path=path,
-            task=task,
-            split=split,
-            n_episodes=len(chosen),
-            n_new=sum(1 for s in chosen if s not in before),
-            n_failures=len(folder.failures),
-            n_attempts=len(attempted),
-            seeds=list(chosen),
-            attempted=attempted,
-        )
+                parent = os.getpid() if backends.watches_parent(backend) else None
+                with backends.executor(
+                    backend, workers, mp_context=multiprocessing.get_context("spawn"), address=address,
+                    max_retries=max_retries, initializer=_worker_init,
+                    initargs=(task, split, env_factory, env_options, list(sys.path), True, parent),
+                ) as pool:
+                    run.run(lambda seed: pool.submit(_attempt, seed, str(run.path), cameras, max_actions), workers)
+        return run.finish()
     finally:
-        folder.close()
+        run.close()
