@@ -424,7 +424,7 @@ def test_distilbert_matches_reference_and_trains_projection_only(bert_files):
 
 def test_distilbert_cache_and_trainable_variant(bert_files, monkeypatch):
     enc = DistilBert(weights=bert_files["model"], tokenizer=bert_files["vocab"], projection=16)
-    enc.shared_entry.cache(f"distilbert:{enc._tokenizer_id}").clear()
+    enc.shared_entry.cache(enc._features_key()).clear()
     seen = []
     original = DistilBert._encode_uncached
 
@@ -470,6 +470,21 @@ def test_distilbert_named_weights_offline_give_clear_error(bert_files, tmp_path,
     assert "'distilbert-base-uncased'" in message and str(tmp_path) in message and "text.weights" in message
     with pytest.raises(WeightsNotFoundError, match=r"text\.tokenizer"):
         TEXT_ENCODERS.build({"type": "distilbert", "weights": None, "tokenizer": "no-such/tokenizer-xyz"}, "text")
+
+
+def test_distilbert_is_hf_text_with_the_originals_choices(bert_files):
+    from cliport.encoders.hf_text import HFText
+
+    enc = TEXT_ENCODERS.build({"type": "distilbert", "weights": None, "tokenizer": bert_files["vocab"]})
+    assert isinstance(enc, HFText) and enc.pooling == "mean" and enc.projection.in_features == 768
+    # the same random DistilBERT as transformers' own default configuration
+    import transformers
+
+    ref = shared_mod.seeded_init(lambda: transformers.DistilBertModel(transformers.DistilBertConfig()))
+    assert all(torch.equal(a, b) for a, b in zip(enc.shared.state_dict().values(), ref.state_dict().values()))
+    with pytest.raises(SpecError, match=r"^text\.weights: .*must be a directory written by save_pretrained"):
+        TEXT_ENCODERS.build({"type": "distilbert", "weights": bert_files["vocab"], "tokenizer": bert_files["vocab"]},
+                            "text")
 
 
 def test_distilbert_without_transformers_names_the_extra(bert_files, monkeypatch):

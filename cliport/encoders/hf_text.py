@@ -81,8 +81,10 @@ def text_part(model: nn.Module) -> nn.Module:
     return model
 
 
-def load_hf_text(model: str, weights: str | None, config: dict | None, *, seeded: bool = False) -> nn.Module:
-    """The text part of a transformers model, CPU, float32, eval."""
+def load_hf_text(model: str, weights: str | None, config: dict | None, *, seeded: bool = False,
+                 option: str | None = None) -> nn.Module:
+    """The text part of a transformers model, CPU, float32, eval. ``option`` is the spec option a
+    download error names (default: ``weights`` for a local directory, else ``model``)."""
     tf = _transformers()
     if weights is None:
         cfg = load_hf_config(model, config)
@@ -98,27 +100,40 @@ def load_hf_text(model: str, weights: str | None, config: dict | None, *, seeded
     except OSError as err:
         if os.path.isdir(source):
             raise ValueError(f"{source}: cannot load a transformers model from this directory: {err}") from err
-        raise _offline_error("model", source, "weights" if weights != "pretrained" else "model", err,
+        raise _offline_error("model", source, option or ("weights" if weights != "pretrained" else "model"), err,
                              "transformers.AutoModel.from_pretrained") from None
     return text_part(net).float().eval()
 
 
-def load_hf_tokenizer(source: str):
-    """A tokenizer from a hub name, a local directory or a ``vocab.txt`` file (one per source per process)."""
+def _has_vocabulary(tok) -> bool:
+    return len(tok.get_vocab()) > len(set(tok.all_special_tokens))
+
+
+def load_hf_tokenizer(source: str, tokenizer_class: str = "AutoTokenizer"):
+    """A tokenizer from a hub name, a local directory or a ``vocab.txt`` file (one per source per
+    process), built by transformers' ``tokenizer_class``. A tokenizer without a vocabulary
+    (transformers builds an empty one when it finds no vocabulary file) is refused."""
     tf = _transformers()
+    cls = getattr(tf, tokenizer_class)
 
     def build():
         if os.path.isfile(source):
-            return tf.BertTokenizer(source, do_lower_case=True)
+            tok = (tf.BertTokenizer if tokenizer_class == "AutoTokenizer" else cls)(source, do_lower_case=True)
+            if not _has_vocabulary(tok):
+                raise ValueError(f"{source}: no vocabulary in this file (expected one token per line)")
+            return tok
         try:
-            return tf.AutoTokenizer.from_pretrained(source)
+            tok = cls.from_pretrained(source)
+            if not _has_vocabulary(tok):
+                raise OSError("no vocabulary file found")
         except (OSError, ValueError) as err:
             if os.path.isdir(source):
-                raise ValueError(f"{source}: cannot load a tokenizer from this directory: {err}") from err
+                raise ValueError(f"{source}: cannot load a tokenizer with a vocabulary from this directory: {err}") from err
             raise _offline_error("tokenizer", source, "tokenizer", err,
-                                 "transformers.AutoTokenizer.from_pretrained") from None
+                                 f"transformers.{tokenizer_class}.from_pretrained") from None
+        return tok
 
-    return _tokenizers.get(source_id(source), build)
+    return _tokenizers.get((tokenizer_class, source_id(source)), build)
 
 
 def _validate(resolved: dict, path: str) -> None:
@@ -150,6 +165,12 @@ class HFText(TransformersText, FrozenHolder):
     features of each distinct string are computed once per device and shared."""
 
     validate_spec = staticmethod(_validate)
+    #: the attribute of the model when it is trained (its parameters' prefix in a state dict)
+    net_name = "net"
+    #: the spec option a download error of the model names
+    model_option: str | None = None
+    #: transformers' tokenizer class
+    tokenizer_class = "AutoTokenizer"
 
     def __init__(
         self,
@@ -172,13 +193,13 @@ class HFText(TransformersText, FrozenHolder):
         family = f"transformers:{model}:{json.dumps(config, sort_keys=True) if config else ''}"
         source = ("name", "pretrained") if weights == "pretrained" else source_id(weights)
         if frozen:
-            self._hold(shared_model(family, source, lambda: load_hf_text(model, weights, config, seeded=True),
-                                    device="cpu"))
+            self._hold(shared_model(family, source, lambda: load_hf_text(model, weights, config, seeded=True,
+                                                                         option=self.model_option), device="cpu"))
             net = self.shared
         else:
             self._hold(None)
-            self.net = load_hf_text(model, weights, config)
-            net = self.net
+            net = load_hf_text(model, weights, config, option=self.model_option)
+            setattr(self, self.net_name, net)
         self.token_dim = _hidden_size(net.config)
         self.vocab_size = getattr(net.config, "vocab_size", None)
         self.max_length = max_length or getattr(net.config, "max_position_embeddings", None)
@@ -190,21 +211,21 @@ class HFText(TransformersText, FrozenHolder):
     @property
     def tokenizer(self):
         if self._tokenizer_ref.value is None:
-            self._tokenizer_ref.value = load_hf_tokenizer(self.tokenizer_source)
+            self._tokenizer_ref.value = load_hf_tokenizer(self.tokenizer_source, self.tokenizer_class)
         return self._tokenizer_ref.value
 
     @property
     def device(self) -> torch.device:
         if self.frozen:
             return self.shared_entry.device
-        return next(self.net.parameters()).device
+        return next(self._trainable_net().parameters()).device
 
     @property
     def model_label(self) -> str:
         return self.model_name
 
     def _trainable_net(self) -> nn.Module:
-        return self.net
+        return getattr(self, self.net_name)
 
     def _features_key(self) -> str:
         return f"hf_text:{self.pooling}:{source_id(self.tokenizer_source)}"
