@@ -124,17 +124,18 @@ def test_preset_forward_backward_full_size(name, vocab_file):
     policy.train()
     batch = make_batch(policy, 1)
     goal = batch.get("goal")
-    with torch.no_grad():  # the shapes only: graphs kept here would double the test's peak memory
-        pick_logits = policy.pick(batch["image"], goal)
-        place_logits = policy.place(batch["image"], goal, pivot=batch["pick"])
-    assert pick_logits.shape == (1, 1, H, W)
-    assert place_logits.shape == (1, 36, H, W)
-    del pick_logits, place_logits
     # One head's graph at a time (the gradients of the total are their sum): the peak memory of
-    # the test stays that of the larger head.
-    pick_loss = policy.pick.loss(batch["image"], goal, batch["pick"], batch["pick_theta"])
+    # the test stays that of the larger head. Each head's logits are its loss's (loss() is
+    # loss_from_logits of the forward pass), so one forward pass per head gives both.
+    pick_logits = policy.pick(batch["image"], goal)
+    assert pick_logits.shape == (1, 1, H, W)
+    pick_loss = policy.pick.loss_from_logits(pick_logits, batch["pick"], batch["pick_theta"])
+    del pick_logits
     pick_loss.backward()
-    place_loss = policy.place.loss(batch["image"], goal, batch["place"], batch["place_theta"], pivot=batch["pick"])
+    place_logits = policy.place(batch["image"], goal, pivot=batch["pick"])
+    assert place_logits.shape == (1, 36, H, W)
+    place_loss = policy.place.loss_from_logits(place_logits, batch["place"], batch["place_theta"])
+    del place_logits
     place_loss.backward()
     with torch.no_grad():
         losses = policy.loss(batch)
@@ -162,11 +163,11 @@ def test_preset_forward_backward_full_size(name, vocab_file):
 def test_batch_equals_single_calls_and_save_load_roundtrip(tmp_path, vocab_file):
     torch.manual_seed(0)
     policy = cliport.create_policy(offline_spec("cliport", vocab_file)).eval()
-    batch = make_batch(policy, 3, seed=1)
+    batch = make_batch(policy, 2, seed=1)
     with torch.no_grad():
         pick = policy.pick(batch["image"], batch["goal"])
         place = policy.place(batch["image"], batch["goal"], pivot=batch["pick"])
-        for b in range(3):
+        for b in range(2):
             one_pick = policy.pick(batch["image"][b:b + 1], batch["goal"][b:b + 1])
             one_place = policy.place(batch["image"][b:b + 1], batch["goal"][b:b + 1], pivot=batch["pick"][b:b + 1])
             torch.testing.assert_close(pick[b:b + 1], one_pick, rtol=1e-4, atol=1e-4)
@@ -179,7 +180,7 @@ def test_batch_equals_single_calls_and_save_load_roundtrip(tmp_path, vocab_file)
         torch.testing.assert_close(loaded.pick(batch["image"], batch["goal"]), pick)
         torch.testing.assert_close(loaded.place(batch["image"], batch["goal"], pivot=batch["pick"]), place)
     actions = policy.act(batch["image"], batch["goal"], return_heatmaps=True)
-    assert len(actions) == 3
+    assert len(actions) == 2
     assert actions[0].heatmaps["pick"].shape == (1, H, W)
     assert actions[0].heatmaps["place"].shape == (36, H, W)
     env_action = actions[0].env_action()

@@ -160,10 +160,47 @@ def test_unseen_colors_use_train_colors_in_train_mode():
         env.close()
 
 
+#: The original's Hanoi disk collision shapes, measured by ray casts from the axis in the disk's
+#: mid-plane: the hole wall at 12.9-13.9 mm, the outer boundary at 31 / 36 / 41 mm.
+ORIGINAL_HANOI_HOLE_MM = (12.9, 13.9)
+ORIGINAL_HANOI_OUTER_MM = (31.0, 36.0, 41.0)
+
+
+def test_hanoi_disks_collide_like_the_originals_within_a_millimetre():
+    """A ray-cast probe (360 directions) of each disk's collision shape: the hole wall and the
+    outer boundary are within 1 mm of the original's at every angle, so a disk on its rod sits
+    off its axis by what the original allows (at most 8.9 mm, inside the 1 cm tolerance)."""
+    import math
+
+    import pybullet
+    from pybullet_utils import bullet_client
+
+    from cliport.envs import assets
+
+    client = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
+    try:
+        angles = np.linspace(0, 2 * np.pi, 360, endpoint=False)
+        axis = [(0.0, 0.0, 0.5)] * len(angles)
+        far = [(0.1 * math.cos(a), 0.1 * math.sin(a), 0.5) for a in angles]
+        for i, outer_mm in enumerate(ORIGINAL_HANOI_OUTER_MM):
+            disk = client.loadURDF(assets.path(f"hanoi-disk{i}"), [0, 0, 0.5], useFixedBase=True)
+            hole = np.array([h[2] * 100.0 for h in client.rayTestBatch(axis, far)])  # mm from the axis
+            outer = np.array([(1.0 - h[2]) * 100.0 for h in client.rayTestBatch(far, axis)])
+            assert hole.min() >= ORIGINAL_HANOI_HOLE_MM[0] - 1 and hole.max() <= ORIGINAL_HANOI_HOLE_MM[1] + 1, \
+                (i, hole.min(), hole.max())
+            assert np.abs(outer - outer_mm).max() <= 1.0, (i, outer.min(), outer.max())
+            rod_mm = 1000 * assets.HANOI_ROD_RADIUS
+            assert hole.max() - rod_mm <= 8.9 + 1.0  # the largest offset a disk on its rod can take
+            client.removeBody(disk)
+    finally:
+        client.disconnect()
+
+
 def test_bowl_and_hanoi_disks_are_the_originals():
     """The bowl's walls sit 2.7 cm off its origin like the original mesh (bounds x 0.413-0.536,
     y -0.054-0.072 for a bowl at (0.5, 0)), 3.5 cm tall; Hanoi disks 3.0 / 3.5 / 4.0 cm outer
-    radius, 1.5 cm hole, 1 cm thick, 0.1 kg each."""
+    radius, 1.5 cm hole, 1 cm thick, 0.1 kg each, as drawn (their collision shapes are the
+    original's too: the test above)."""
     from cliport.envs import assets
 
     env = make("towers-of-hanoi-seq-seen-colors", mode="train")

@@ -395,7 +395,13 @@ HANOI_ROD_RADIUS, HANOI_ROD_LENGTH = 0.005, 0.05
 HANOI_DISKS = ((0.030, 0.015, 0.010), (0.035, 0.015, 0.010), (0.040, 0.015, 0.010))
 #: mass of each disk (kg), as the original's
 HANOI_DISK_MASS = 0.1
-HANOI_SEGMENTS = 6
+#: (outer, inner) radius of each disk's collision shape: the original's, as a ray cast from the
+#: axis measures it (its collision shape is not its drawn ring: outer 31 / 36 / 41 mm, the hole
+#: wall at 12.9-13.9 mm, so a disk on its 5 mm rod sits at most 8.9 mm off its axis, inside the
+#: 1 cm scoring tolerance; a 1.5 cm hole would let it sit 10 mm off)
+HANOI_COLLISION = ((0.031, 0.0134), (0.036, 0.0134), (0.041, 0.0134))
+#: boxes of each disk's collision ring: with 16 the faces are within 0.4 mm of a circle
+HANOI_SEGMENTS = 16
 
 
 @register("hanoi-stand")
@@ -413,14 +419,22 @@ def _hanoi_stand():
     return {"stand.urdf": single_link("hanoi-stand", parts, mass=0.0, friction=0.5, inertia=(0, 0, 0))}
 
 
+def _polygon_radius(radius: float, segments: int) -> float:
+    """The face distance of a regular ``segments``-gon whose boundary (face centres to corners)
+    is centred on ``radius``."""
+    return 2.0 * radius / (1.0 + 1.0 / math.cos(math.pi / segments))
+
+
 def _hanoi_disk(i: int):
-    """Ring: a 24-segment visual annulus; collision is a hexagonal frame of 6 boxes whose faces
-    touch the inner and outer radii (it covers the visual ring and keeps contacts few)."""
+    """Ring: a 24-segment visual annulus (the original's drawn disk); collision is a ring of
+    :data:`HANOI_SEGMENTS` boxes whose inner and outer boundaries lie on the original's collision
+    radii (:data:`HANOI_COLLISION`) within half a millimetre."""
     outer, inner, thick = HANOI_DISKS[i]
     parts = []
     for size, xyz, rpy in ring_boxes(inner, outer, -thick / 2, thick / 2, 24):
         parts.append(visual(box_geometry(size), xyz, rpy, rgba=WHITE))
-    for size, xyz, rpy in ring_boxes(inner, outer, -thick / 2, thick / 2, HANOI_SEGMENTS):
+    c_outer, c_inner = (_polygon_radius(r, HANOI_SEGMENTS) for r in HANOI_COLLISION[i])
+    for size, xyz, rpy in ring_boxes(c_inner, c_outer, -thick / 2, thick / 2, HANOI_SEGMENTS):
         parts.append(collision(box_geometry(size), xyz, rpy))
     mass = HANOI_DISK_MASS
     izz = 0.5 * mass * (outer**2 + inner**2)
