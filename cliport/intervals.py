@@ -17,7 +17,7 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["ScoreInterval", "score_interval", "pooled_interval", "CONFIDENCE", "BOOTSTRAP_RESAMPLES"]
+__all__ = ["ScoreInterval", "score_interval", "pooled_interval", "mean_interval", "CONFIDENCE", "BOOTSTRAP_RESAMPLES"]
 
 CONFIDENCE = 0.95
 BOOTSTRAP_RESAMPLES = 10_000
@@ -60,8 +60,20 @@ def score_interval(scores: Sequence[float], confidence: float = CONFIDENCE, seed
         return ScoreInterval(mean, 100.0 * float(ci.low), 100.0 * float(ci.high), int(x.size), "wilson")
     if x.size < 2:  # one partial-credit episode says nothing about the spread
         return ScoreInterval(mean, 0.0, 100.0, 1, "bootstrap")
+    low, high = mean_interval(x, confidence, seed)
+    return ScoreInterval(mean, max(0.0, low), min(100.0, high), int(x.size), "bootstrap")
+
+
+def mean_interval(values: Sequence[float], confidence: float = CONFIDENCE, seed: int = 0) -> tuple[float, float]:
+    """The ``confidence`` bootstrap interval (BCa, percentile where BCa degenerates) of the mean
+    of any measured values (two or more), drawn from a generator seeded by ``seed``."""
+    from scipy import stats
+
+    x = np.asarray(values, dtype=np.float64)
+    if x.ndim != 1 or x.size < 2:
+        raise ValueError(f"mean_interval: expected two or more values, got shape {x.shape}")
     if np.allclose(x, x[0]):
-        return ScoreInterval(mean, mean, mean, int(x.size), "bootstrap")
+        return float(x.mean()), float(x.mean())
     res = stats.bootstrap((x,), np.mean, confidence_level=confidence, n_resamples=BOOTSTRAP_RESAMPLES,
                           method="BCa", rng=np.random.default_rng(seed))
     low, high = float(res.confidence_interval.low), float(res.confidence_interval.high)
@@ -69,7 +81,7 @@ def score_interval(scores: Sequence[float], confidence: float = CONFIDENCE, seed
         res = stats.bootstrap((x,), np.mean, confidence_level=confidence, n_resamples=BOOTSTRAP_RESAMPLES,
                               method="percentile", rng=np.random.default_rng(seed))
         low, high = float(res.confidence_interval.low), float(res.confidence_interval.high)
-    return ScoreInterval(mean, max(0.0, low), min(100.0, high), int(x.size), "bootstrap")
+    return low, high
 
 
 def pooled_interval(per_seed: Sequence[Sequence[float]], confidence: float = CONFIDENCE,
