@@ -400,8 +400,8 @@ HANOI_DISK_MASS = 0.1
 #: wall at 12.9-13.9 mm, so a disk on its 5 mm rod sits at most 8.9 mm off its axis, inside the
 #: 1 cm scoring tolerance; a 1.5 cm hole would let it sit 10 mm off)
 HANOI_COLLISION = ((0.031, 0.0134), (0.036, 0.0134), (0.041, 0.0134))
-#: boxes of each disk's collision ring: with 16 the faces are within 0.4 mm of a circle
-HANOI_SEGMENTS = 16
+#: boxes of each disk's collision ring: with 12 the boundaries are within 0.7 mm of the radii
+HANOI_SEGMENTS = 12
 
 
 @register("hanoi-stand")
