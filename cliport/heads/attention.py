@@ -16,7 +16,7 @@ from typing import Annotated, ClassVar, Literal
 import torch
 from torch import nn
 
-from cliport.heads.losses import HeatmapHead, Reduction
+from cliport.heads.losses import HeatmapHead, Reduction, instruction
 from cliport.heads.rotation import rotate, rotation_angles
 from cliport.registry import DERIVED, HEADS, Child, Range, SpecError, join_path
 from cliport.streams.fcn import build_fcn
@@ -71,7 +71,7 @@ class Attention(HeatmapHead, nn.Module):
         return image
 
     def _lang(self, goal):
-        return goal if isinstance(goal, (list, tuple)) else None
+        return instruction(goal)
 
     def forward(self, image: torch.Tensor, goal=None, pivot=None) -> torch.Tensor:
         """Logits ``[B, R, H, W]``; ``goal`` is B instructions (or None); ``pivot`` is ignored."""

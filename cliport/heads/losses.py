@@ -17,7 +17,7 @@ from typing import Literal
 import torch
 import torch.nn.functional as F
 
-__all__ = ["HeadOutput", "Reduction", "rotation_indices", "label_indices", "heatmap_cross_entropy",
+__all__ = ["HeadOutput", "Reduction", "instruction", "rotation_indices", "label_indices", "heatmap_cross_entropy",
            "heatmap_softmax", "decode", "HeatmapHead"]
 
 Reduction = Literal["mean", "sum"]
@@ -31,6 +31,13 @@ class HeadOutput:
     pixel: torch.Tensor
     theta: torch.Tensor
     heatmap: torch.Tensor
+
+
+def instruction(goal):
+    """The instructions in a head's ``goal`` (a list of B strings), or None for a goal image or
+    no goal. A head passes them on to its FCN, which gives them to the streams that are
+    conditioned on language (``streams.fcn``)."""
+    return goal if isinstance(goal, (list, tuple)) else None
 
 
 def rotation_indices(theta: torch.Tensor, n_rotations: int) -> torch.Tensor:

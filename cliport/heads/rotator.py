@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from cliport.heads.attention import Attention, HeadKind, Rotations
-from cliport.heads.losses import HeadOutput, Reduction, heatmap_cross_entropy, heatmap_softmax, rotation_indices
+from cliport.heads.losses import HeadOutput, Reduction, heatmap_cross_entropy, heatmap_softmax, instruction, rotation_indices
 from cliport.heads.rotation import rotated_crops, rotation_angles
 from cliport.heads.transport import CropSize, check_pivot
 from cliport.registry import DERIVED, HEADS, Child
@@ -61,7 +61,7 @@ class Rotator(nn.Module):
         """Scores ``[B, k]`` of the k rotations of the crop centred on ``pixel [B, 2]``."""
         angles = rotation_angles(self.n_rotations, device=image.device)
         crops = rotated_crops(image, pixel.to(image.device), angles, self.crop_size)  # [B*k, C, c, c]
-        lang = goal if isinstance(goal, (list, tuple)) else None
+        lang = instruction(goal)
         out = self.rotator(crops, lang)  # [B*k, 1, c, c]
         c = self.crop_size // 2
         return out[:, 0, c, c].reshape(image.shape[0], self.n_rotations)

@@ -28,7 +28,7 @@ from torch import nn
 
 from cliport.heads.attention import HeadKind, Rotations
 from cliport.heads.correlation import transport_correlation
-from cliport.heads.losses import HeatmapHead, Reduction
+from cliport.heads.losses import HeatmapHead, Reduction, instruction
 from cliport.heads.rotation import rotated_crops, rotation_angles
 from cliport.registry import DERIVED, HEADS, Child, MultipleOf, Range, SpecError, join_path
 from cliport.streams.fcn import build_fcn
@@ -134,7 +134,7 @@ class Transport(HeatmapHead, nn.Module):
                                      resample=self.resample)
 
     def features(self, image: torch.Tensor, goal, pivot: torch.Tensor):
-        lang = goal if isinstance(goal, (list, tuple)) else None
+        lang = instruction(goal)
         key = self.key(self.pad_image(image), lang)  # [B, k, H+c, W+c]
         kernels = self.query_kernels(self.query, image, pivot, lang)  # [B*R, k, c, c]
         return key, kernels
