@@ -38,7 +38,7 @@ def _exception_classes():
 def test_every_library_exception_is_a_cliport_error():
     classes = _exception_classes()
     # the walk found the known ones (so an empty or broken walk cannot pass)
-    for name in ("cliport.registry.SpecError", "cliport.ablate.TableError", "cliport.checkpoint.CheckpointError",
+    for name in ("cliport.schema.SpecError", "cliport.ablate.TableError", "cliport.checkpoint.CheckpointError",
                  "cliport.convert.unpickle.UnsafePickleError", "cliport.data.episode.EpisodeError",
                  "cliport.backends.WorkerLost", "cliport.encoders.shared.WeightsNotFoundError"):
         assert name in classes
