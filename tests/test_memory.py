@@ -208,7 +208,18 @@ def test_optimizer_in_backward_gives_the_parameters_and_state_of_the_normal_step
 
 
 def test_optimizer_in_backward_with_checkpointing_matches_the_normal_step_on_the_policy():
-    batch = _batch(4)
+    # One thread: with two, the recomputed and the kept activations' reductions are split
+    # differently, and a few of 10^5 weights differ by up to 4e-6 after two Adam steps (0.4 % of
+    # one step), which is the threads' summation order, not the step.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        _optimizer_in_backward_matches(_batch(4))
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _optimizer_in_backward_matches(batch):
     plain, fast = _policy(), _policy()
     memory.apply_activation_checkpointing(fast, "blocks")
     opt_a = memory.make_adam(plain.trainable_parameters(), 1e-3, "for-loop")
@@ -284,8 +295,8 @@ def test_cli_flags_reach_train(monkeypatch, tmp_path):
     assert tuple(choices["adam_impl"]) == memory.ADAM_IMPLS
     seen = {}
 
-    def fake_train(*a, **kw):
-        seen.update(kw)
+    def fake_train(config):
+        seen.update(vars(config))
         return tr.TrainResult(run_dir=tmp_path, steps=1, resumed_from=1, checkpoints=[])
 
     monkeypatch.setattr(tr, "train", fake_train)
@@ -293,11 +304,11 @@ def test_cli_flags_reach_train(monkeypatch, tmp_path):
     assert tr.main(base + ["--activation-checkpointing", "--adam-impl", "foreach", "--optimizer-in-backward"]) == 0
     assert (seen["activation_checkpointing"], seen["adam_impl"], seen["optimizer_in_backward"]) == ("streams", "foreach", True)
     assert tr.main(base + ["--activation-checkpointing", "blocks"]) == 0
-    assert (seen["activation_checkpointing"], seen["adam_impl"], seen["optimizer_in_backward"]) == ("blocks", None, False)
+    assert (seen["activation_checkpointing"], seen["adam_impl"], seen["optimizer_in_backward"]) == ("blocks", memory.DEFAULT_ADAM_IMPL, False)
     returned = []
     monkeypatch.setattr("cliport.allocator.return_freed_memory", lambda: returned.append(1) or True)
     assert tr.main(base + ["--low-memory"]) == 0
-    assert (seen["activation_checkpointing"], seen["adam_impl"], seen["optimizer_in_backward"]) == ("nested", None, True)
+    assert (seen["activation_checkpointing"], seen["adam_impl"], seen["optimizer_in_backward"]) == ("nested", memory.DEFAULT_ADAM_IMPL, True)
     assert returned == [1]
     assert tr.main(base + ["--low-memory", "--activation-checkpointing", "streams"]) == 0
     assert (seen["activation_checkpointing"], seen["optimizer_in_backward"]) == ("streams", True)
