@@ -282,12 +282,10 @@ class TrainResult:
 
 
 def _autocast(amp: str | None, device: torch.device):
-    if amp in (None, "", "none", "fp32"):
+    """``amp`` as TrainConfig leaves it: None, ``bf16`` or ``fp16``."""
+    if amp is None:
         return contextlib.nullcontext()
-    dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(amp)
-    if dtype is None:
-        raise ValueError(f"--amp: expected bf16, fp16 or none, got {amp!r}")
-    return torch.autocast(device_type=device.type, dtype=dtype)
+    return torch.autocast(device_type=device.type, dtype={"bf16": torch.bfloat16, "fp16": torch.float16}[amp])
 
 
 def build_policy(spec: dict, seed: int):

@@ -575,24 +575,25 @@ class _Generation:
         self.path, self.task, self.split, self.n = path, task, split, n
         self.cameras, self.env_options, self.limits, self.max_actions = cameras, env_options, limits, max_actions
         self.folder = _Folder(path, task, split)
+        self.bar = None
         try:
             self.desc = _check_manifest(self.folder, cameras, env_options, n)
-        except BaseException:
-            self.folder.close()
-            raise
-        for s in self.folder.successes.values():
-            for key in ("renderer", "physics"):
-                if self.desc.get(key) is None and s.get(key) is not None:
-                    self.desc[key] = s[key]
-        self.before = set(self.folder.successes)
-        self.pending: list[int] = []  # in flight
-        self.attempted: list[int] = []  # in the order their results arrived
-        self.chosen, self.next_k, self.error = _scan_prefix(self.folder, n, *limits)
-        self.bar = None
-        if progress:
-            from tqdm import tqdm
+            for s in self.folder.successes.values():
+                for key in ("renderer", "physics"):
+                    if self.desc.get(key) is None and s.get(key) is not None:
+                        self.desc[key] = s[key]
+            self.before = set(self.folder.successes)
+            self.pending: list[int] = []  # in flight
+            self.attempted: list[int] = []  # in the order their results arrived
+            self.chosen, self.next_k, self.error = _scan_prefix(self.folder, n, *limits)
+            if progress:
+                from tqdm import tqdm
 
-            self.bar = tqdm(total=n, initial=len(self.chosen), desc=f"{task}-{split}", unit="ep", dynamic_ncols=True)
+                self.bar = tqdm(total=n, initial=len(self.chosen), desc=f"{task}-{split}", unit="ep",
+                                dynamic_ncols=True)
+        except BaseException:
+            self.folder.close()  # the folder's lock is released whatever went wrong here
+            raise
 
     @property
     def complete(self) -> bool:

@@ -428,7 +428,7 @@ def _polygon_radius(radius: float, segments: int) -> float:
 def _hanoi_disk(i: int):
     """Ring: a 24-segment visual annulus (the original's drawn disk); collision is a ring of
     :data:`HANOI_SEGMENTS` boxes whose inner and outer boundaries lie on the original's collision
-    radii (:data:`HANOI_COLLISION`) within half a millimetre."""
+    radii (:data:`HANOI_COLLISION`) within 0.7 mm."""
     outer, inner, thick = HANOI_DISKS[i]
     parts = []
     for size, xyz, rpy in ring_boxes(inner, outer, -thick / 2, thick / 2, 24):

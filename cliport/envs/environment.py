@@ -18,6 +18,7 @@ from gymnasium import spaces
 from pybullet_utils import bullet_client
 
 from ..geometry import BOUNDS, IMAGE_SHAPE, pixel_pose, quat_from_yaw
+from ..io import quiet_native_output
 from . import assets, renderers
 from .observer import Observer
 from .renderers import RENDERERS, default_renderer
@@ -132,7 +133,7 @@ class CliportEnv(gym.Env):
                 "place": spaces.Box(ACTION_LOW, ACTION_HIGH, dtype=np.float32),
             }
         )
-        with renderers.quiet_stdout():  # "argv[0]="
+        with quiet_native_output():  # "argv[0]="
             self.client = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
         self.renderer, flag = renderers.load(self.client, renderer, id(self))
         self.observer = Observer(self.client, self.renderer, flag)

@@ -12,7 +12,6 @@ under a renderer. ``bench/bench_renderers.py`` prints them for every task;
 from __future__ import annotations
 
 import atexit
-import contextlib
 import importlib.util
 import os
 from typing import Any
@@ -20,8 +19,10 @@ from typing import Any
 import numpy as np
 import pybullet
 
+from cliport.io import quiet_native_output
+
 __all__ = ["RENDERERS", "DEFAULT_RENDERER", "RENDERER_VARIABLE", "default_renderer", "load", "release",
-           "quiet_stdout", "OBJECT_HEIGHT", "LIGHTING_OPTIONS", "colour_difference", "near_colour_pixels",
+           "OBJECT_HEIGHT", "LIGHTING_OPTIONS", "colour_difference", "near_colour_pixels",
            "target_square_pixels", "lighting_sensitivity"]
 
 RENDERERS = ("auto", "egl", "tiny")
@@ -64,16 +65,6 @@ def _close_egl_clients() -> None:
     _EGL_OPEN.clear()
 
 
-@contextlib.contextmanager
-def quiet_stdout():
-    """Silence C-level prints on stdout and stderr (PyBullet and its EGL plugin announce
-    themselves there, in the middle of progress bars)."""
-    from cliport.io import quiet_native_output
-
-    with quiet_native_output():
-        yield
-
-
 def load(client, choice: str, owner: int) -> tuple[str, int]:
     """Set up renderer ``choice`` ('auto', 'egl' or 'tiny') on ``client`` for the environment
     ``owner`` (its id); returns the renderer's name and its ``getCameraImage`` flag. 'auto'
@@ -82,7 +73,7 @@ def load(client, choice: str, owner: int) -> tuple[str, int]:
         plugin = None
         spec = importlib.util.find_spec("eglRenderer")
         if spec is not None and spec.origin:
-            with quiet_stdout():
+            with quiet_native_output():
                 plugin = client.loadPlugin(spec.origin, "_eglRendererPlugin")
                 if plugin is not None and plugin >= 0:  # the first two renders print the GL vendor
                     for _ in range(2):
@@ -118,7 +109,7 @@ def release(client, renderer: str, owner: int) -> None:
 
 def _disconnect(client) -> None:
     try:
-        with quiet_stdout():  # "Destroy EGL OpenGL window."
+        with quiet_native_output():  # "Destroy EGL OpenGL window."
             client.disconnect()
     except Exception:
         pass
