@@ -46,6 +46,7 @@ def main(argv=None) -> int:
     p.add_argument("--channels-last", action="store_true")
     p.add_argument("--batch-size", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--lr", type=float, default=None, help="Adam's learning rate (default: the paper's 1e-4)")
     p.add_argument("--threads", type=int, default=None)
     add_output(p, "output folder: a run folder per preset and demo count, the combined plot "
                   "(default %(default)s)", default="bench-runs/learning")
@@ -70,7 +71,7 @@ def main(argv=None) -> int:
                                      save_steps=args.save_steps, episodes=args.episodes, split=args.split,
                                      overrides=overrides or None, data_dir=data_dir, seed=args.seed,
                                      batch_size=args.batch_size, amp=args.amp, channels_last=args.channels_last,
-                                     label=f"{preset} n={demos}", progress=sys.stderr.isatty())
+                                     label=f"{preset} n={demos}", progress=sys.stderr.isatty(), lr=args.lr)
             for r in records:
                 print(json.dumps({"bench": "learning", "device": device_name("cpu"),
                                   "threads": torch.get_num_threads(), **r}), flush=True)

@@ -60,7 +60,7 @@ __all__ = ["Table", "load_table", "run_table", "write_outputs", "main", "TableEr
 TOP_KEYS = {"name", "title", "description", "rows", "tasks", "demos", "seeds", "train", "eval",
             "data", "overrides", "scales", "split", "paper", "recipe"}
 ROW_KEYS = {"label", "preset", "overrides", "train_task", "train", "note", "tasks", "paper", "if_no_pretrained"}
-TRAIN_KEYS = {"steps", "batch_size", "save_steps", "amp"}
+TRAIN_KEYS = {"steps", "batch_size", "save_steps", "amp", "lr"}
 EVAL_KEYS = {"val_episodes", "test_episodes", "workers"}
 DATA_KEYS = {"train", "val", "test", "workers", "renderer"}
 PAPER_KEYS = {"demos", "scores"}
@@ -529,7 +529,7 @@ def run_cell(table: Table, row: Row, task: str, demos: int, seed: int, out: Path
         tr.train(row.preset, train_task, demos, int(settings["steps"]), run,
                  batch_size=int(settings.get("batch_size", 1)), overrides=cell_overrides(table, row),
                  data_dir=data_dir, seed=seed, save_steps=settings.get("save_steps"),
-                 amp=settings.get("amp"), progress=progress)
+                 amp=settings.get("amp"), lr=float(settings.get("lr", tr.LR)), progress=progress)
         timing.lap("train")
         ev.evaluate(run, task, "val", int(table.eval["val_episodes"]), "all", data_dir=data_dir,
                     workers=int(table.eval.get("workers", 1)), progress=progress, **parallel)
@@ -699,7 +699,9 @@ def header_lines(table: Table, cells: list[dict], key: str | None = None) -> lis
         lines.append("Recipe: the paper's (each preset's own numerics).")
     steps = table.train["steps"]
     saves = table.train.get("save_steps")
+    lr = table.train.get("lr")
     lines.append(f"Training: {steps} steps at batch {table.train.get('batch_size', 1)}"
+                 + (f", Adam's learning rate {lr:g} (the paper's: 1e-4)" if lr is not None else "")
                  + (f", checkpoints at steps {', '.join(map(str, saves))}" if saves else "")
                  + f"; seeds {', '.join(map(str, table.seeds))}.")
     if key == "test":

@@ -66,12 +66,13 @@ def learning_curve(preset: str | dict, task: str, demos: int, steps: int, out: s
                    overrides: Sequence[str] | None = None, data_dir: str | Path | None = None,
                    seed: int = 0, batch_size: int = 1, amp: str | None = None, channels_last: bool = False,
                    augment: bool = True, eval_workers: int = 1, label: str | None = None,
-                   progress: bool = True) -> list[dict]:
+                   progress: bool = True, lr: float | None = None) -> list[dict]:
     """Train and score one curve (see the module docstring); returns its records, step 0 first.
 
     ``split`` is where the checkpoints are scored: ``val`` (the paper's selection split),
     ``test``, or ``train`` (the demonstrations' own scenes: an overfitting check).
     ``augment=False`` trains without the SE(2) augmentation (for overfitting checks).
+    ``lr`` is Adam's learning rate (default: the paper's).
     """
     from cliport import evaluate as ev
     from cliport import train as tr
@@ -92,7 +93,7 @@ def learning_curve(preset: str | dict, task: str, demos: int, steps: int, out: s
     t0 = time.perf_counter()
     result = tr.train(preset, task, demos, steps, run, batch_size=batch_size, overrides=overrides, data_dir=data_dir,
                       seed=seed, save_steps=saves, amp=amp, channels_last=channels_last, progress=progress,
-                      log_every=1, sampler=sampler)
+                      log_every=1, sampler=sampler, lr=tr.LR if lr is None else lr)
     train_seconds = time.perf_counter() - t0
     timing_path = out / "train_time.json"
     timing = ckpt.read_json(timing_path) if timing_path.is_file() else {}

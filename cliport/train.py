@@ -1,8 +1,9 @@
 """Training: ``cliport train`` and :func:`train`.
 
-Iteration-based training with Adam (lr 1e-4) over the policy's trainable parameters, the paper's
-checkpoint steps, exact resume, TensorBoard + ``metrics.jsonl`` logging, optional bf16/fp16
-autocast, and data-parallel training over ``torchrun`` processes.
+Iteration-based training with Adam (lr 1e-4, the paper's; ``--lr`` sets another) over the
+policy's trainable parameters, the paper's checkpoint steps, exact resume, TensorBoard +
+``metrics.jsonl`` logging, optional bf16/fp16 autocast, and data-parallel training over
+``torchrun`` processes.
 
 Data sampling is a pure function of ``(seed, step, sample index)``: sample ``j`` of the global
 batch at step ``t`` is the dataset's drawn sample ``j`` of pass ``t``
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import sys
 from dataclasses import dataclass, field, fields
@@ -310,7 +312,8 @@ def _check_run_args(run_dir: Path, args: dict) -> None:
     if not path.exists():
         return
     old = ckpt.read_json(path)
-    keys = ("task", "n_demos", "batch_size", "seed", "spec")
+    keys = ("task", "n_demos", "batch_size", "seed", "spec", "lr")
+    old.setdefault("lr", LR)  # runs recorded before the learning rate could be set used the paper's
     diff = [k for k in keys if old.get(k) != args.get(k)]
     if diff:
         raise ValueError(
@@ -333,6 +336,7 @@ class TrainConfig:
     ``bench/README.md`` for where it is faster); checkpoints are written contiguous either way.
     ``keep_optimizer``: ``last`` keeps the optimizer state (twice the weights' size) only in the
     newest checkpoint, the one a resume starts from; ``all`` keeps it in every checkpoint.
+    ``lr`` is Adam's learning rate (the paper's 1e-4 by default); a resume must use the run's own.
     ``memory_check`` refuses to start (``MemoryError``) when the available memory cannot hold
     the gradients and Adam moments on top of the weights.
     ``activation_checkpointing`` (``streams``, ``blocks`` or ``nested``, :mod:`cliport.memory`)
@@ -369,6 +373,7 @@ class TrainConfig:
     activation_checkpointing: str | None = None
     adam_impl: str | None = None
     optimizer_in_backward: bool = False
+    lr: float = LR
 
     def __post_init__(self):
         self.out = Path(self.out)
@@ -378,6 +383,9 @@ class TrainConfig:
             raise ValueError(f"steps must be at least 1, got {self.steps}")
         if self.batch_size < 1:
             raise ValueError(f"batch size must be at least 1, got {self.batch_size}")
+        self.lr = float(self.lr)
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise ValueError(f"lr: expected a positive learning rate, got {self.lr!r}")
         if self.amp in ("", "none", "fp32"):
             self.amp = None
         if self.amp not in (None, "bf16", "fp16"):
@@ -409,7 +417,7 @@ class TrainConfig:
                 "n_demos": self.demos, "batch_size": self.batch_size * world, "seed": self.seed, "spec": spec,
                 "steps": self.steps, "data_dir": str(self.data_dir.resolve()), "amp": self.amp, "world_size": world,
                 "channels_last": bool(self.channels_last), "activation_checkpointing": self.activation_checkpointing,
-                "adam_impl": self.adam_impl, "optimizer_in_backward": bool(self.optimizer_in_backward)}
+                "adam_impl": self.adam_impl, "optimizer_in_backward": bool(self.optimizer_in_backward), "lr": self.lr}
 
 
 @dataclass
@@ -492,7 +500,7 @@ def train(config: TrainConfig | str | dict, *args, sampler=None, **kwargs) -> Tr
             record = _train_step(trainee, batch, step, config, dev, dist_info)
             result.losses.append({"step": step, **record})
             if step % config.log_every == 0 or step in checkpoint_steps:
-                logger.log(step, {**record, "lr": LR})
+                logger.log(step, {**record, "lr": config.lr})
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(pick=f"{record['pick']:.4g}", place=f"{record['place']:.4g}")  # mean losses are ~1e-4
@@ -555,9 +563,9 @@ def _build_or_restore(config: TrainConfig, spec: dict, latest, dev: torch.device
     # (place) parameters. Adam is per-parameter, and the two sets are disjoint, so a single Adam
     # over both equals the pair exactly.
     if config.optimizer_in_backward:
-        optimizer = memory.OptimizerInBackward(params, LR, config.adam_impl)
+        optimizer = memory.OptimizerInBackward(params, config.lr, config.adam_impl)
     else:
-        optimizer = memory.make_adam(params, LR, config.adam_impl)
+        optimizer = memory.make_adam(params, config.lr, config.adam_impl)
     if state is not None:
         try:
             if config.optimizer_in_backward:

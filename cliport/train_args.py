@@ -33,6 +33,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_output(p, "run folder: checkpoints, losses, run.json", required=True)
     add_data_root(p, "the training demos (default: the run folder's parent's data/)", default=None, dest="data_dir")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--lr", type=float, default=1e-4,
+                   help="Adam's learning rate (default 1e-4, the paper's)")
     p.add_argument("--save-steps", type=int, nargs="+", default=None,
                    help="checkpoint steps (default: the paper's, truncated to --steps)")
     p.add_argument("--keep-optimizer", choices=["last", "all"], default="last",

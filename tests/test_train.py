@@ -57,13 +57,15 @@ def test_one_config_object_is_the_command_lines_options_and_checks_itself():
                 "--no-memory-check"]))
     assert (config.overrides, config.data_dir, config.progress, config.amp, config.resume_every, config.memory_check) \
         == (["place.n_rotations=12"], Path("d"), False, None, None, False)
-    assert config.adam_impl == "fused" and config.checkpoint_steps == [5]
+    assert config.adam_impl == "fused" and config.checkpoint_steps == [5] and config.lr == tr.LR == 1e-4
+    assert tr.TrainConfig.from_args(parser.parse_args(base + ["--lr", "5e-4"])).run_record({}, world=1)["lr"] == 5e-4
     assert tr.TrainConfig.from_args(parser.parse_args(base)).data_dir == Path("runs/data")  # the run's parent's data/
     record = config.run_record({"type": "x"}, world=2)
     assert (record["batch_size"], record["n_demos"], record["world_size"]) == (2, 2, 2)
     for bad, match in (({"steps": 0}, "steps must be at least 1"), ({"batch_size": 0}, "batch size"),
                        ({"amp": "fp8"}, "amp: expected bf16, fp16 or none"), ({"keep_optimizer": "some"}, "keep_optimizer"),
-                       ({"adam_impl": "sgd"}, "adam_impl"), ({"activation_checkpointing": "all"}, "activation_checkpointing")):
+                       ({"adam_impl": "sgd"}, "adam_impl"), ({"activation_checkpointing": "all"}, "activation_checkpointing"),
+                       ({"lr": 0}, "lr: expected a positive"), ({"lr": float("nan")}, "lr: expected a positive")):
         with pytest.raises(ValueError, match=match):
             tr.TrainConfig(**{"preset": "transporter", "task": TASK, "demos": 1, "steps": 5, "out": "runs/x", **bad})
     with pytest.raises(TypeError, match="belong in the TrainConfig"):
@@ -170,6 +172,14 @@ def test_a_run_folder_refuses_other_settings(tmp_path, data_root):
     with pytest.raises(ValueError, match="run.json.*seed"):
         tr.train("transporter", TASK, 1, 2, run, overrides=TINY_TRANSPORTER, data_dir=data_root, seed=5,
                  progress=False)
+    with pytest.raises(ValueError, match=r"run.json.*\(lr\)"):  # another learning rate is another run
+        tr.train("transporter", TASK, 1, 2, run, overrides=TINY_TRANSPORTER, data_dir=data_root, lr=1e-3,
+                 progress=False)
+    record = json.loads((run / "run.json").read_text())
+    record.pop("lr")  # a run recorded before the option existed resumes at the paper's rate
+    (run / "run.json").write_text(json.dumps(record))
+    result = tr.train("transporter", TASK, 1, 2, run, overrides=TINY_TRANSPORTER, data_dir=data_root, progress=False)
+    assert result.resumed_from == 1 and json.loads((run / "run.json").read_text())["lr"] == 1e-4
 
 
 @pytest.mark.slow
