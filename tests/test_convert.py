@@ -28,7 +28,6 @@ from cliport.convert.checkpoint import (
 )
 from cliport.convert.unpickle import (
     DamagedFileError,
-    LazyTensor,
     Placeholder,
     UnsafePickleError,
     read_torch_checkpoint,
@@ -64,7 +63,7 @@ def _fake_module(name: str) -> types.ModuleType:
 @pytest.fixture
 def foreign_classes():
     names = ["pytorch_lightning", "pytorch_lightning.callbacks", "pytorch_lightning.callbacks.model_checkpoint",
-             "omegaconf", "omegaconf.dictconfig", "omegaconf.nodes", "somepkg", "somepkg.things"]
+             "pytorch_lightning.utilities", "pytorch_lightning.utilities.parsing", "omegaconf", "omegaconf.dictconfig", "omegaconf.nodes", "somepkg", "somepkg.things"]
     saved = {n: sys.modules.get(n) for n in names}
     mods = {n: _fake_module(n) for n in names}
 
@@ -84,12 +83,17 @@ def foreign_classes():
         def __init__(self):
             self.x = 3
 
+    class AttributeDict(dict):
+        pass
+
     for cls, mod in ((ModelCheckpoint, "pytorch_lightning.callbacks.model_checkpoint"),
+                     (AttributeDict, "pytorch_lightning.utilities.parsing"),
                      (DictConfig, "omegaconf.dictconfig"), (AnyNode, "omegaconf.nodes"), (Thing, "somepkg.things")):
         cls.__module__ = mod
         cls.__qualname__ = cls.__name__
         setattr(mods[mod], cls.__name__, cls)
-    yield types.SimpleNamespace(ModelCheckpoint=ModelCheckpoint, DictConfig=DictConfig, AnyNode=AnyNode, Thing=Thing)
+    yield types.SimpleNamespace(ModelCheckpoint=ModelCheckpoint, DictConfig=DictConfig, AnyNode=AnyNode, Thing=Thing,
+                                AttributeDict=AttributeDict)
     for n, m in saved.items():
         if m is None:
             sys.modules.pop(n, None)
@@ -132,28 +136,61 @@ def test_tensors_views_dtypes_and_placeholders(tmp_path, foreign_classes):
         "callbacks": {fc.ModelCheckpoint: {"k": 1}},
         "thing": fc.Thing(),
         "hp": fc.DictConfig({"lr": 1e-4}),
-        "misc": {"s": {1, 2}, "fs": frozenset({3}), "c": 1 + 2j, "b": b"\x00\x01", "t": (1, "a", None)},
+        "hparams": fc.AttributeDict(lr=1e-4, agent="cliport"),
+        "misc": {"s": {1, 2}, "fs": frozenset({3}), "c": 1 + 2j, "b": b"\x00\x01", "t": (1, "a", None),
+                 "sl": slice(1, 5, 2)},
+        "numpy": {"f": np.float64(2.5), "i": np.int32(-4), "a": np.arange(6, dtype=np.float32).reshape(2, 3),
+                  "fortran": np.asfortranarray(np.ones((2, 3), np.uint8)), "dtype": np.dtype(">i4")},
     }
     path = tmp_path / "small.ckpt"
     torch.save(obj, path)
     _forget()
-    with read_torch_checkpoint(path) as ck:
-        sd = ck.obj["state_dict"]
-        assert all(isinstance(v, LazyTensor) for v in sd.values())
-        for key, value in obj["state_dict"].items():
-            got = sd[key].load()
-            assert got.dtype == value.dtype and tuple(got.shape) == tuple(value.shape), key
-            assert torch.equal(got, value.detach()), key
-        (cb_key,) = ck.obj["callbacks"]
-        assert isinstance(cb_key, type) and issubclass(cb_key, Placeholder)
-        assert cb_key._qualified == "pytorch_lightning.callbacks.model_checkpoint.ModelCheckpoint"
-        thing = ck.obj["thing"]
-        assert isinstance(thing, Placeholder) and thing._state == {"x": 3}
-        assert to_plain(ck.obj["hp"])["state"]["_content"] == {"lr": 1e-4}
-        assert ck.obj["misc"] == obj["misc"]
-        assert "somepkg.things.Thing" in ck.placeholders
+    ck = read_torch_checkpoint(path)
+    sd = ck.obj["state_dict"]
+    for key, value in obj["state_dict"].items():
+        got = sd[key]
+        assert isinstance(got, torch.Tensor), key
+        assert got.dtype == value.dtype and tuple(got.shape) == tuple(value.shape), key
+        assert torch.equal(got, value.detach()), key
+    # The tensors are views of the memory-mapped file: a storage shared by several tensors is one
+    # mapping, not a copy per tensor.
+    assert sd["view"].untyped_storage().data_ptr() == sd["w"].untyped_storage().data_ptr()
+    assert sd["t"].untyped_storage().data_ptr() == sd["w"].untyped_storage().data_ptr()
+    if Path("/proc/self/maps").is_file():
+        assert _mapped_from(sd["w"], path) and _mapped_from(sd["half"], path)
+    (cb_key,) = ck.obj["callbacks"]
+    assert isinstance(cb_key, type) and issubclass(cb_key, Placeholder)
+    assert cb_key._qualified == "pytorch_lightning.callbacks.model_checkpoint.ModelCheckpoint"
+    thing = ck.obj["thing"]
+    assert isinstance(thing, Placeholder) and thing._state == {"x": 3}
+    assert to_plain(ck.obj["hp"])["state"]["_content"] == {"lr": 1e-4}
+    # Lightning's AttributeDict of hyper-parameters is read as the plain dict it is.
+    assert type(ck.obj["hparams"]) is dict and ck.obj["hparams"] == {"lr": 1e-4, "agent": "cliport"}
+    assert ck.obj["misc"] == obj["misc"]
+    got_np = ck.obj["numpy"]
+    for key, value in obj["numpy"].items():
+        assert type(got_np[key]) is type(value), key
+        if isinstance(value, np.ndarray):
+            np.testing.assert_array_equal(got_np[key], value)
+            assert got_np[key].dtype == value.dtype and got_np[key].flags.f_contiguous == value.flags.f_contiguous
+        else:
+            assert got_np[key] == value, key
+    assert "somepkg.things.Thing" in ck.placeholders
+    assert "pytorch_lightning.utilities.parsing.AttributeDict" not in ck.placeholders
     # Reading imported none of the foreign modules.
     assert not any(n.split(".")[0] in ("pytorch_lightning", "omegaconf", "somepkg") for n in sys.modules)
+
+
+def _mapped_from(tensor: torch.Tensor, path: Path) -> bool:
+    """Whether the tensor's bytes lie in a memory mapping of the file ``path`` (Linux)."""
+    ptr, real = tensor.untyped_storage().data_ptr(), os.path.realpath(path)
+    for line in Path("/proc/self/maps").read_text().splitlines():
+        fields = line.split(maxsplit=5)
+        if len(fields) == 6 and fields[5] == real:
+            lo, hi = (int(x, 16) for x in fields[0].split("-"))
+            if lo <= ptr < hi:
+                return True
+    return False
 
 
 class _CallsSystem:
@@ -196,6 +233,18 @@ def test_a_pickle_that_calls_code_is_refused(tmp_path, make, name):
 
     assert main([str(path), "--out", str(tmp_path / "out")]) == 1
     assert not (tmp_path / "out" / "checkpoints").exists()
+
+
+def test_a_pickle_torch_cannot_scan_is_refused(tmp_path):
+    """Protocol 4 (``STACK_GLOBAL``, framing): torch's weights-only reader neither lists nor reads
+    it, so the call to os.system is neither found as a global nor run."""
+    marker = tmp_path / "ran"
+    path = tmp_path / "evil4.ckpt"
+    torch.save({"state_dict": {"w": torch.zeros(2)}, "x": _CallsSystem(marker)}, path, pickle_protocol=4)
+    with pytest.raises(UnsafePickleError) as err:
+        read_torch_checkpoint(path)
+    assert str(path) in str(err.value) and "refused" in str(err.value)
+    assert not marker.exists()
 
 
 def test_plain_pickles_of_numpy_data():
@@ -249,8 +298,7 @@ def test_a_truncated_file_names_itself(tmp_path, keep):
     cut = int(len(data) * keep) if keep < 1 else keep
     path.write_bytes(data[:cut])
     with pytest.raises(DamagedFileError) as err:
-        with read_torch_checkpoint(path) as ck:
-            ck.obj["state_dict"]["w"].load()
+        read_torch_checkpoint(path)
     assert str(path) in str(err.value)
     assert "truncated" in str(err.value) or "damaged" in str(err.value)
 
@@ -328,10 +376,10 @@ def test_agent_name_from_omegaconf_hyper_parameters(tmp_path, foreign_classes):
     path = tmp_path / "hp.ckpt"
     torch.save(lightning_top_level({}, fc, agent="clip_lingunet_transporter"), path)
     _forget()
-    with read_torch_checkpoint(path) as ck:
-        # The keys would say cliport; the recorded agent name wins.
-        assert detect_preset(["attention.attn_stream_two.clip_rn50.x", "attention.attn_stream_two.lang_proj1.weight"],
-                             ck.obj["hyper_parameters"]) == "clip_only"
+    ck = read_torch_checkpoint(path)
+    # The keys would say cliport; the recorded agent name wins.
+    assert detect_preset(["attention.attn_stream_two.clip_rn50.x", "attention.attn_stream_two.lang_proj1.weight"],
+                         ck.obj["hyper_parameters"]) == "clip_only"
 
 
 # ----------------------------------------------------------------------------- full layouts (slow)
@@ -378,22 +426,20 @@ def _check_converted(src: Path, folder: Path, preset: str, drift_fcn: str | None
     clip_file = load_file(str(folder / "clip_rn50.safetensors"))
     checked = set()
     first_copy = sorted(p for p, kind in layout.fcns.values() if kind == "semantic")[0]
-    with read_torch_checkpoint(src) as ck:
-        for key, lazy in ck.obj["state_dict"].items():
-            kind, where = map_key(layout, key)
-            written = lazy.load()
-            if kind == "policy":
-                assert torch.equal(ours[where], written), key
-                checked.add(where)
-                continue
-            fcn, suffix = where.split("|")
-            if fcn == first_copy:  # the CLIP file holds the first stream's copy, in its precision
-                stored = clip_file[clip_encoder_key(suffix)]
-                assert torch.equal(stored, written.to(stored.dtype)), key
-            if drift_fcn is not None and suffix.startswith("visual."):
-                target = f"{fcn}.vision.{clip_encoder_key(suffix)}"
-                assert torch.equal(ours[target], written.to(ours[target].dtype)), key
-                checked.add(target)
+    for key, written in read_torch_checkpoint(src).obj["state_dict"].items():
+        kind, where = map_key(layout, key)
+        if kind == "policy":
+            assert torch.equal(ours[where], written), key
+            checked.add(where)
+            continue
+        fcn, suffix = where.split("|")
+        if fcn == first_copy:  # the CLIP file holds the first stream's copy, in its precision
+            stored = clip_file[clip_encoder_key(suffix)]
+            assert torch.equal(stored, written.to(stored.dtype)), key
+        if drift_fcn is not None and suffix.startswith("visual."):
+            target = f"{fcn}.vision.{clip_encoder_key(suffix)}"
+            assert torch.equal(ours[target], written.to(ours[target].dtype)), key
+            checked.add(target)
     assert checked == set(ours)  # every tensor of the converted policy came from the file
 
 

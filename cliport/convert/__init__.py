@@ -1,11 +1,12 @@
 """Bring in what people already have: the original code's released checkpoints and datasets.
 
 Both are pickles; they are read with :mod:`cliport.convert.unpickle`, which never runs
-pickled code.
+pickled code (checkpoints through torch's weights-only ``torch.load``, datasets through a
+data-only unpickler).
 """
 from cliport.convert.unpickle import (
+    Checkpoint,
     DamagedFileError,
-    LazyTensor,
     Placeholder,
     UnsafePickleError,
     read_torch_checkpoint,
@@ -14,7 +15,7 @@ from cliport.convert.unpickle import (
 )
 
 __all__ = [
-    "DamagedFileError", "LazyTensor", "Placeholder", "UnsafePickleError",
+    "Checkpoint", "DamagedFileError", "Placeholder", "UnsafePickleError",
     "read_torch_checkpoint", "restricted_load", "restricted_loads", "convert_checkpoint",
     "convert_original_dataset",
 ]

@@ -7,7 +7,8 @@ FCNs are called ``attn_stream_one``/``attn_stream_two``, ``key_stream_one``/``ke
 output fusion). Each semantic stream owns a full CLIP RN50 (``clip_rn50``, conv/linear weights
 in float16). :func:`convert_checkpoint`:
 
-1. reads the file with the restricted unpickler (nothing pickled is ever run);
+1. reads the file with ``torch.load(weights_only=True, mmap=True)`` and inert placeholders for
+   Lightning's classes (nothing pickled is ever run; tensors stay memory-mapped);
 2. maps every ``state_dict`` key onto this library's policy modules (:func:`map_key`), checks
    its shape, and fails naming the keys it cannot place;
 3. checks that the CLIP copies are the same model: their weights must be identical (they were
@@ -40,7 +41,7 @@ import torch
 
 from cliport.errors import CliportError
 from cliport.io import file_sha256
-from cliport.convert.unpickle import DamagedFileError, LazyTensor, TorchCheckpoint, UnsafePickleError, to_plain
+from cliport.convert.unpickle import Checkpoint, DamagedFileError, UnsafePickleError, read_torch_checkpoint, to_plain
 
 __all__ = [
     "ConversionError",
@@ -267,20 +268,20 @@ class Report:
 
 
 
-def _shape(t: LazyTensor) -> str:
+def _shape(t: torch.Tensor) -> str:
     return "x".join(map(str, t.shape)) or "scalar"
 
 
-def _split_keys(ckpt: TorchCheckpoint, layout: Layout) -> tuple[dict, dict, list[str]]:
+def _split_keys(ckpt: Checkpoint, layout: Layout) -> tuple[dict, dict, list[str]]:
     state = ckpt.obj.get("state_dict") if isinstance(ckpt.obj, dict) else None
     if not isinstance(state, dict):
         raise ConversionError(f"{ckpt.path}: no 'state_dict' mapping at the top level "
                               f"(found {sorted(map(str, ckpt.obj))[:8] if isinstance(ckpt.obj, dict) else type(ckpt.obj).__name__})")
-    policy_keys: dict[str, tuple[str, LazyTensor]] = {}
-    clip: dict[str, dict[str, LazyTensor]] = {}
+    policy_keys: dict[str, tuple[str, torch.Tensor]] = {}
+    clip: dict[str, dict[str, torch.Tensor]] = {}
     unknown = []
     for key, value in state.items():
-        if not isinstance(value, LazyTensor):
+        if not isinstance(value, torch.Tensor):
             raise ConversionError(f"{ckpt.path}: state_dict[{key!r}] is not a tensor ({type(value).__name__})")
         where = map_key(layout, key)
         if where is None:
@@ -293,7 +294,7 @@ def _split_keys(ckpt: TorchCheckpoint, layout: Layout) -> tuple[dict, dict, list
     return policy_keys, clip, unknown
 
 
-def _compare_clip_copies(path: Path, clip: dict[str, dict[str, LazyTensor]]) -> tuple[list[str], list[str]]:
+def _compare_clip_copies(path: Path, clip: dict[str, dict[str, torch.Tensor]]) -> tuple[list[str], list[str]]:
     """Check the streams' CLIP copies: same keys and shapes, identical weights. Returns the sorted
     keys and the BatchNorm buffers that differ between copies."""
     fcns = sorted(clip)
@@ -305,13 +306,13 @@ def _compare_clip_copies(path: Path, clip: dict[str, dict[str, LazyTensor]]) -> 
             raise ConversionError(f"{path}: the CLIP copies of {fcns[0]} and {fcn} have different keys ({missing})")
     drift = []
     for key in keys:
-        ref = first[key].load()
+        ref = first[key]
         for fcn in fcns[1:]:
             other = clip[fcn][key]
             if other.shape != tuple(ref.shape) or other.dtype != ref.dtype:
                 raise ConversionError(f"{path}: CLIP key {key}: {fcn} has {_shape(other)} {other.dtype}, "
                                       f"{fcns[0]} has {tuple(ref.shape)} {ref.dtype}")
-            if not torch.equal(other.load(), ref):
+            if not torch.equal(other, ref):
                 if _is_bn_buffer(key):
                     drift.append(key)
                     break
@@ -365,91 +366,92 @@ def convert_checkpoint(path: str | os.PathLike, out: str | os.PathLike, *, prese
 
     path, out = Path(path), Path(out)
     owned = _check_output_folder(out, force)
-    with TorchCheckpoint(path) as ckpt:
-        obj = ckpt.obj
-        if not isinstance(obj, dict):
-            raise ConversionError(f"{path}: top level is {type(obj).__name__}, expected a Lightning checkpoint dict")
-        state = obj.get("state_dict")
-        keys = list(state) if isinstance(state, dict) else []
-        if not preset:
-            try:
-                preset = detect_preset(keys, obj.get("hyper_parameters"))
-            except ConversionError as err:
-                raise ConversionError(f"{path}: {err}; name the agent with --preset "
-                                      f"({', '.join(sorted(LAYOUTS))})") from None
-        if preset not in LAYOUTS:
-            raise ConversionError(f"preset {preset!r} has no released layout; supported: {', '.join(LAYOUTS)}")
-        layout = LAYOUTS[preset]
-        report = Report(source=str(path), preset=preset, placeholders=ckpt.placeholders)
-        policy_keys, clip, unknown = _split_keys(ckpt, layout)
-        if unknown and not allow_unknown:
-            raise ConversionError(f"{path}: {len(unknown)} state_dict keys do not belong to the {preset} layout: "
-                                  f"{unknown[:8]}")
-        if not clip:
-            raise ConversionError(f"{path}: no CLIP weights (…clip_rn50.*) in the state_dict")
-        clip_keys, drift = _compare_clip_copies(path, clip)
-        report.clip_keys, report.clip_copies, report.clip_bn_drift = len(clip_keys), len(clip), drift
-        for name in obj:
-            if name != "state_dict":
-                report.not_converted[str(name)] = to_plain(obj[name]) if name not in (
-                    "optimizer_states", "callbacks") else f"{type(obj[name]).__name__} (not needed to act)"
-        if unknown:
-            report.not_converted["state_dict keys outside the layout"] = unknown
-        step = int(step if step is not None else obj.get("global_step", 0) or 0)
-
-        ckdir = out / "checkpoints"
-        final = ckdir / ckpt_mod.step_dirname(step)
-        tmp = ckdir / f".tmp-{final.name}-{os.getpid()}"
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        tmp.mkdir(parents=True)
+    ckpt = read_torch_checkpoint(path)
+    obj = ckpt.obj
+    if not isinstance(obj, dict):
+        raise ConversionError(f"{path}: top level is {type(obj).__name__}, expected a Lightning checkpoint dict")
+    state = obj.get("state_dict")
+    keys = list(state) if isinstance(state, dict) else []
+    if not preset:
         try:
-            first = clip[sorted(clip)[0]]
-            save_file({clip_encoder_key(k): first[k].load().contiguous() for k in clip_keys}, str(tmp / CLIP_FILE),
-                      metadata={"source": path.name})
-            overrides = _spec_overrides(layout, str(tmp / CLIP_FILE), precision, bool(drift))
-            report.switches = [o for o in overrides if ".weights=" not in o]
-            policy = cliport.create_policy(preset, overrides)
-            target = policy.state_dict()  # shares storage with the policy: filled in place
-            filled: set[str] = set()
-            with torch.no_grad():
-                for ours, (orig, lazy) in policy_keys.items():
-                    if ours not in target:
-                        raise ConversionError(f"{path}: {orig} maps to {ours}, which the {preset} policy does not have")
-                    if tuple(target[ours].shape) != lazy.shape:
-                        raise ConversionError(f"{path}: {orig} has shape {_shape(lazy)}, {ours} needs "
-                                              f"{'x'.join(map(str, target[ours].shape)) or 'scalar'}")
-                    target[ours].copy_(lazy.load())
-                    filled.add(ours)
-                if drift:
-                    for fcn, tensors in clip.items():
-                        prefix = _private_visual_prefix(policy, fcn, layout)
-                        for suffix, lazy in tensors.items():
-                            ours = prefix + clip_encoder_key(suffix)
-                            if suffix.startswith("visual.") and ours in target:  # the attention pool is not kept
-                                target[ours].copy_(lazy.load())
-                                filled.add(ours)
-            missing = sorted(set(target) - filled)
-            if missing:
-                raise ConversionError(f"{path}: the checkpoint has nothing for {len(missing)} tensors of the "
-                                      f"{preset} policy: {missing[:8]}")
-            report.mapped = len(policy_keys)
-            del target
-            cliport.save(policy, tmp)
-            del policy
-            spec_meta = json.loads((tmp / "spec.json").read_text())
-            spec_meta = _replace_strings(spec_meta, str(tmp / CLIP_FILE), str((final / CLIP_FILE).resolve()))
-            atomic_write_json(tmp / "spec.json", spec_meta)
-            _write_manifest(tmp, step)
-            if final.exists():
-                if final.name not in owned:  # never delete a checkpoint the converter did not write
-                    raise ConversionError(f"{final}: a checkpoint this converter did not write is in the way; "
-                                          f"give another --step or another --out")
-                shutil.rmtree(final)
-            os.replace(tmp, final)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
+            preset = detect_preset(keys, obj.get("hyper_parameters"))
+        except ConversionError as err:
+            raise ConversionError(f"{path}: {err}; name the agent with --preset "
+                                  f"({', '.join(sorted(LAYOUTS))})") from None
+    if preset not in LAYOUTS:
+        raise ConversionError(f"preset {preset!r} has no released layout; supported: {', '.join(LAYOUTS)}")
+    layout = LAYOUTS[preset]
+    report = Report(source=str(path), preset=preset, placeholders=ckpt.placeholders)
+    policy_keys, clip, unknown = _split_keys(ckpt, layout)
+    if unknown and not allow_unknown:
+        raise ConversionError(f"{path}: {len(unknown)} state_dict keys do not belong to the {preset} layout: "
+                              f"{unknown[:8]}")
+    if not clip:
+        raise ConversionError(f"{path}: no CLIP weights (…clip_rn50.*) in the state_dict")
+    clip_keys, drift = _compare_clip_copies(path, clip)
+    report.clip_keys, report.clip_copies, report.clip_bn_drift = len(clip_keys), len(clip), drift
+    for name in obj:
+        if name != "state_dict":
+            report.not_converted[str(name)] = to_plain(obj[name]) if name not in (
+                "optimizer_states", "callbacks") else f"{type(obj[name]).__name__} (not needed to act)"
+    if unknown:
+        report.not_converted["state_dict keys outside the layout"] = unknown
+    step = int(step if step is not None else obj.get("global_step", 0) or 0)
+
+    ckdir = out / "checkpoints"
+    final = ckdir / ckpt_mod.step_dirname(step)
+    tmp = ckdir / f".tmp-{final.name}-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    try:
+        first = clip[sorted(clip)[0]]
+        # an owned contiguous copy of each tensor (the file's tensors are views of its mapping)
+        save_file({clip_encoder_key(k): first[k].clone(memory_format=torch.contiguous_format) for k in clip_keys},
+                  str(tmp / CLIP_FILE), metadata={"source": path.name})
+        overrides = _spec_overrides(layout, str(tmp / CLIP_FILE), precision, bool(drift))
+        report.switches = [o for o in overrides if ".weights=" not in o]
+        policy = cliport.create_policy(preset, overrides)
+        target = policy.state_dict()  # shares storage with the policy: filled in place
+        filled: set[str] = set()
+        with torch.no_grad():
+            for ours, (orig, tensor) in policy_keys.items():
+                if ours not in target:
+                    raise ConversionError(f"{path}: {orig} maps to {ours}, which the {preset} policy does not have")
+                if target[ours].shape != tensor.shape:
+                    raise ConversionError(f"{path}: {orig} has shape {_shape(tensor)}, {ours} needs "
+                                          f"{'x'.join(map(str, target[ours].shape)) or 'scalar'}")
+                target[ours].copy_(tensor)
+                filled.add(ours)
+            if drift:
+                for fcn, tensors in clip.items():
+                    prefix = _private_visual_prefix(policy, fcn, layout)
+                    for suffix, tensor in tensors.items():
+                        ours = prefix + clip_encoder_key(suffix)
+                        if suffix.startswith("visual.") and ours in target:  # the attention pool is not kept
+                            target[ours].copy_(tensor)
+                            filled.add(ours)
+        missing = sorted(set(target) - filled)
+        if missing:
+            raise ConversionError(f"{path}: the checkpoint has nothing for {len(missing)} tensors of the "
+                                  f"{preset} policy: {missing[:8]}")
+        report.mapped = len(policy_keys)
+        del target
+        cliport.save(policy, tmp)
+        del policy
+        spec_meta = json.loads((tmp / "spec.json").read_text())
+        spec_meta = _replace_strings(spec_meta, str(tmp / CLIP_FILE), str((final / CLIP_FILE).resolve()))
+        atomic_write_json(tmp / "spec.json", spec_meta)
+        _write_manifest(tmp, step)
+        if final.exists():
+            if final.name not in owned:  # never delete a checkpoint the converter did not write
+                raise ConversionError(f"{final}: a checkpoint this converter did not write is in the way; "
+                                      f"give another --step or another --out")
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     from cliport.io import atomic_write_bytes
 
     atomic_write_bytes(ckdir / "last", (final.name + "\n").encode())

@@ -1,19 +1,22 @@
 """Reading pickles written by other code without running any of it.
 
-:class:`RestrictedUnpickler` rebuilds tensors, storages, numpy arrays and plain containers.
-Any other class reference becomes an inert :class:`Placeholder` type (PyTorch Lightning keys
-its callbacks by class objects; hyper-parameters may be OmegaConf objects): instances of it are
-created without running their code (``NEWOBJ``, ``BUILD`` only record arguments and state).
-A pickle that *calls* anything outside a short list of known reconstructors (``REDUCE`` on,
-say, ``os.system``) is refused with :class:`UnsafePickleError` naming the file and the callable.
+Checkpoints (``torch.save`` zip archives, the released Lightning ``.ckpt`` files) are read by
+:func:`read_torch_checkpoint` with ``torch.load(weights_only=True, mmap=True)``: torch's own
+restricted unpickler rebuilds the tensors as views of the memory-mapped file (no copy of a
+storage is made, so a 1.6 GB checkpoint is not held in memory), and the classes the file refers
+to that torch does not allow (Lightning's callbacks and hyper-parameter containers, found first
+with ``torch.serialization.get_unsafe_globals_in_checkpoint``) are allowed for that one load as
+inert :class:`Placeholder` types under their names, so no foreign module is imported. Instances
+of them are created without running their code (``NEWOBJ``, ``BUILD`` only record arguments and
+state); a pickle that *calls* anything outside a short list of known reconstructors (``REDUCE``
+on, say, ``os.system``) is refused with :class:`UnsafePickleError` naming the file and the
+callable, whether our placeholders or torch's reader refuse it.
 
-:func:`read_torch_checkpoint` reads a ``torch.save`` zip archive (``*/data.pkl`` plus one
-entry per storage) with this unpickler; tensors come back as :class:`LazyTensor` references
-whose bytes are read only when :meth:`LazyTensor.load` is called, so a 1.6 GB checkpoint is
-not held in memory at once. :func:`restricted_load` reads a plain pickle file with the same
-rules; with ``data_only=True`` (the original datasets) the rules are stricter still: the file
-may hold numpy arrays and scalars, lists, dicts, tuples, numbers, strings, bytes and None, and
-a reference to anything else, called or not, is refused (no placeholders are made).
+The original datasets are plain pickles of numpy arrays, which torch's reader does not rebuild:
+they keep :class:`RestrictedUnpickler`, read by :func:`restricted_load` with the same rules;
+with ``data_only=True`` the rules are stricter still: the file may hold numpy arrays and
+scalars, lists, dicts, tuples, numbers, strings, bytes and None, and a reference to anything
+else, called or not, is refused (no placeholders are made).
 """
 from __future__ import annotations
 
@@ -21,8 +24,9 @@ import _compat_pickle
 import io
 import os
 import pickle
-import zipfile
+import re
 from collections import OrderedDict
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -35,12 +39,11 @@ __all__ = [
     "UnsafePickleError",
     "DamagedFileError",
     "Placeholder",
-    "LazyTensor",
     "RestrictedUnpickler",
     "restricted_load",
     "restricted_loads",
+    "Checkpoint",
     "read_torch_checkpoint",
-    "materialize",
     "to_plain",
 ]
 
@@ -121,119 +124,6 @@ def placeholder_type(module: str, name: str) -> type:
     return _PLACEHOLDER_TYPES[key]
 
 
-# ----------------------------------------------------------------------------- tensors
-
-_STORAGE_DTYPES = {
-    "FloatStorage": torch.float32, "DoubleStorage": torch.float64, "HalfStorage": torch.float16,
-    "BFloat16Storage": torch.bfloat16, "LongStorage": torch.int64, "IntStorage": torch.int32,
-    "ShortStorage": torch.int16, "CharStorage": torch.int8, "ByteStorage": torch.uint8,
-    "BoolStorage": torch.bool, "UntypedStorage": torch.uint8,
-}
-
-
-class _StorageType:
-    """What ``torch.FloatStorage`` and friends resolve to: only their dtype is used."""
-
-    def __init__(self, name: str):
-        self.name = name
-        self.dtype = _STORAGE_DTYPES[name]
-
-    def __repr__(self) -> str:
-        return f"torch.{self.name}"
-
-
-class _Storage:
-    """One storage entry of a zip checkpoint (read on demand)."""
-
-    def __init__(self, reader: "_ZipReader | None", key: str, dtype: torch.dtype, numel: int):
-        self.reader, self.key, self.dtype, self.numel = reader, key, dtype, int(numel)
-        self._data: torch.Tensor | None = None
-
-    def data(self) -> torch.Tensor:
-        if self._data is not None:
-            return self._data
-        if self.reader is None:
-            raise DamagedFileError(f"storage {self.key!r} has no archive to read from")
-        raw = self.reader.read_storage(self.key)
-        itemsize = torch.empty((), dtype=self.dtype).element_size()
-        if len(raw) != self.numel * itemsize:
-            raise DamagedFileError(
-                f"{self.reader.path}: storage data/{self.key} has {len(raw)} bytes, the pickle says "
-                f"{self.numel} x {itemsize} (truncated or damaged)")
-        if not raw:
-            return torch.empty(0, dtype=self.dtype)
-        return torch.frombuffer(bytearray(raw), dtype=self.dtype)
-
-    def keep(self) -> None:
-        """Keep the bytes in memory (for storages shared by several tensors)."""
-        self._data = self.data()
-
-
-class LazyTensor:
-    """A tensor of a checkpoint, described by its storage, offset, size and stride; its bytes
-    are read by :meth:`load`."""
-
-    def __init__(self, storage: _Storage, offset: int, size: tuple, stride: tuple):
-        self.storage, self.offset = storage, int(offset)
-        self.shape = tuple(int(s) for s in size)
-        self.stride = tuple(int(s) for s in stride)
-        self.dtype = storage.dtype
-        if self.shape:
-            last = self.offset + sum((n - 1) * s for n, s in zip(self.shape, self.stride)) if all(self.shape) else -1
-        else:
-            last = self.offset
-        if last >= storage.numel:
-            raise DamagedFileError(
-                f"tensor of shape {self.shape} at offset {self.offset} runs past its storage "
-                f"({storage.numel} elements)")
-
-    def numel(self) -> int:
-        n = 1
-        for s in self.shape:
-            n *= s
-        return n
-
-    def load(self) -> torch.Tensor:
-        data = self.storage.data()
-        return torch.as_strided(data, self.shape, self.stride, self.offset).clone()
-
-    def __repr__(self) -> str:
-        dims = "x".join(map(str, self.shape)) or "scalar"
-        return f"LazyTensor({dims}, {str(self.dtype).replace('torch.', '')})"
-
-
-def _rebuild_tensor_v2(storage, storage_offset, size, stride, requires_grad=False, backward_hooks=None, metadata=None):
-    if not isinstance(storage, _Storage):
-        raise UnsafePickleError(f"_rebuild_tensor_v2 expects a storage, got {type(storage).__name__}")
-    return LazyTensor(storage, storage_offset, tuple(size), tuple(stride))
-
-
-def _rebuild_tensor(storage, storage_offset, size, stride):
-    return _rebuild_tensor_v2(storage, storage_offset, size, stride)
-
-
-def _rebuild_parameter(data, requires_grad=False, backward_hooks=None, state=None):
-    if not isinstance(data, LazyTensor):
-        raise UnsafePickleError(f"_rebuild_parameter expects a tensor, got {type(data).__name__}")
-    return data
-
-
-def _rebuild_from_type_v2(func, new_type, args, state):
-    if func not in (_rebuild_tensor_v2, _rebuild_parameter, _rebuild_tensor):
-        raise UnsafePickleError(f"_rebuild_from_type_v2 with {func!r} is not a tensor rebuild")
-    if new_type not in (_TENSOR_TYPE, _PARAMETER_TYPE):
-        raise UnsafePickleError(f"tensor subclass {new_type!r} is not supported")
-    return func(*args)
-
-
-_TENSOR_TYPE = placeholder_type("torch", "Tensor")
-_PARAMETER_TYPE = placeholder_type("torch.nn.parameter", "Parameter")
-
-
-def _torch_size(values=()):
-    return tuple(values)
-
-
 # ----------------------------------------------------------------------------- numpy
 
 
@@ -291,12 +181,6 @@ _SAFE_CALLS: dict[tuple[str, str], Any] = {
     ("builtins", "slice"): slice,
     ("copyreg", "_reconstructor"): _reconstructor,
     ("_codecs", "encode"): _codecs_encode,
-    ("torch._utils", "_rebuild_tensor_v2"): _rebuild_tensor_v2,
-    ("torch._utils", "_rebuild_tensor"): _rebuild_tensor,
-    ("torch._utils", "_rebuild_parameter"): _rebuild_parameter,
-    ("torch._utils", "_rebuild_parameter_with_state"): _rebuild_parameter,
-    ("torch._tensor", "_rebuild_from_type_v2"): _rebuild_from_type_v2,
-    ("torch", "Size"): _torch_size,
     ("numpy.core.multiarray", "_reconstruct"): _np_reconstruct,
     ("numpy._core.multiarray", "_reconstruct"): _np_reconstruct,
     ("numpy.core.multiarray", "scalar"): _np_scalar,
@@ -309,8 +193,6 @@ _SAFE_CALLS: dict[tuple[str, str], Any] = {
 _SAFE_VALUES: dict[tuple[str, str], Any] = {
     ("numpy", "ndarray"): np.ndarray,
     ("builtins", "object"): object,
-    ("torch", "Tensor"): _TENSOR_TYPE,
-    ("torch.nn.parameter", "Parameter"): _PARAMETER_TYPE,
 }
 # What a data file (``data_only``) may refer to: numpy's array, dtype and scalar reconstructors
 # (both the ``numpy.core`` and the ``numpy._core`` spellings) and protocol 2's spelling of bytes.
@@ -334,24 +216,17 @@ class RestrictedUnpickler(pickle.Unpickler):
     """A :class:`pickle.Unpickler` that never imports or runs code named by the pickle.
 
     ``data_only``: resolve only numpy's reconstructors (see :data:`_DATA_CALLS`); any other
-    global is refused when the pickle names it, and persistent ids (storages) are refused.
+    global is refused when the pickle names it. Persistent ids (the storages of a ``torch.save``
+    archive, which :func:`read_torch_checkpoint` reads) are always refused.
     """
 
-    def __init__(self, file: BinaryIO, *, source: str = "<pickle>", storages: "_ZipReader | None" = None,
-                 data_only: bool = False):
+    def __init__(self, file: BinaryIO, *, source: str = "<pickle>", data_only: bool = False):
         super().__init__(file)
         self.source = source
-        self.storages = storages
         self.data_only = data_only
-        self.placeholders: set[str] = set()
-        self._storage_cache: dict[str, _Storage] = {}
 
     def find_class(self, module: str, name: str):
-        # Python 2 names (protocol < 3 pickles, e.g. torch.save's protocol 2): ``__builtin__.set``.
-        if (module, name) in _compat_pickle.NAME_MAPPING:
-            module, name = _compat_pickle.NAME_MAPPING[(module, name)]
-        elif module in _compat_pickle.IMPORT_MAPPING:
-            module = _compat_pickle.IMPORT_MAPPING[module]
+        module, name = _py3_name(module, name)
         key = (module, name)
         if self.data_only:
             if key in _DATA_CALLS:
@@ -366,32 +241,31 @@ class RestrictedUnpickler(pickle.Unpickler):
             return _SAFE_CALLS[key]
         if key in _SAFE_VALUES:
             return _SAFE_VALUES[key]
-        if module == "torch" and name in _STORAGE_DTYPES:
-            return _StorageType(name)
-        if module == "torch.storage" and name == "UntypedStorage":
-            return _StorageType("UntypedStorage")
-        if _is_class_name(name.rpartition(".")[2]) or module.startswith(_INERT_CALL_PACKAGES):
-            self.placeholders.add(f"{module}.{name}")
-            placeholder = placeholder_type(module, name)
-            if module.startswith(_INERT_CALL_PACKAGES):
-                return placeholder
-            return _guarded_type(placeholder, self.source)
-        # A lower-case global (a function): only allowed ones are ever resolved.
-        return _Refused(f"{module}.{name}", self.source)
+        return _stand_in(module, name, self.source)[0]
 
     def persistent_load(self, pid):
-        if self.data_only:
-            raise UnsafePickleError(f"{self.source}: the pickle refers to external storage {pid!r}; a data file "
-                                    f"is self-contained, so it is refused")
-        if not (isinstance(pid, tuple) and len(pid) == 5 and pid[0] == "storage"):
-            raise UnsafePickleError(f"{self.source}: unsupported persistent id {pid!r}")
-        _, storage_type, key, _location, numel = pid
-        if not isinstance(storage_type, _StorageType):
-            raise UnsafePickleError(f"{self.source}: storage of unknown type {storage_type!r}")
-        key = str(key)
-        if key not in self._storage_cache:
-            self._storage_cache[key] = _Storage(self.storages, key, storage_type.dtype, numel)
-        return self._storage_cache[key]
+        kind = "data file" if self.data_only else "plain pickle (a checkpoint is read by read_torch_checkpoint)"
+        raise UnsafePickleError(f"{self.source}: the pickle refers to external storage {pid!r}; a {kind} "
+                                f"is self-contained, so it is refused")
+
+
+def _py3_name(module: str, name: str) -> tuple[str, str]:
+    """Python 2 names (protocol < 3 pickles, e.g. torch.save's protocol 2): ``__builtin__.set``."""
+    if (module, name) in _compat_pickle.NAME_MAPPING:
+        return _compat_pickle.NAME_MAPPING[(module, name)]
+    return _compat_pickle.IMPORT_MAPPING.get(module, module), name
+
+
+def _stand_in(module: str, name: str, source: str) -> tuple[Any, bool]:
+    """What a global outside the known reconstructors resolves to, and whether it is a class:
+    a placeholder type (inert for the known frameworks, refusing calls for other classes) or,
+    for a lower-case global (a function), a reference that refuses to be called."""
+    if _is_class_name(name.rpartition(".")[2]) or module.startswith(_INERT_CALL_PACKAGES):
+        placeholder = placeholder_type(module, name)
+        if module.startswith(_INERT_CALL_PACKAGES):
+            return placeholder, True
+        return _guarded_type(placeholder, source), True
+    return _Refused(f"{module}.{name}", source), False
 
 
 class _Refused:
@@ -454,101 +328,102 @@ def _run(unpickler: RestrictedUnpickler, source: str) -> Any:
     except UnsafePickleError as err:
         msg = str(err)
         raise UnsafePickleError(msg if msg.startswith(source) else f"{source}: {msg}") from None
-    except DamagedFileError:
-        raise
     except EOFError:
         raise DamagedFileError(f"{source}: the pickle ends early (truncated file)") from None
     except (pickle.UnpicklingError, ValueError, TypeError, AttributeError, IndexError, KeyError) as err:
         raise DamagedFileError(f"{source}: not a readable pickle ({type(err).__name__}: {err})") from None
 
 
-# ----------------------------------------------------------------------------- torch zip archives
+# ----------------------------------------------------------------------------- torch checkpoints
 
 
-class _ZipReader:
-    def __init__(self, path: Path):
-        self.path = path
-        try:
-            self.zip = zipfile.ZipFile(path)
-        except FileNotFoundError:
-            raise FileNotFoundError(f"{path}: file not found") from None
-        except (zipfile.BadZipFile, OSError) as err:
-            head = b""
-            try:
-                with open(path, "rb") as f:
-                    head = f.read(4)
-            except OSError:
-                pass
-            if head[:2] == b"PK":
-                raise DamagedFileError(f"{path}: truncated or damaged zip archive ({err})") from None
-            raise DamagedFileError(
-                f"{path}: not a PyTorch zip checkpoint (torch.save since PyTorch 1.6); legacy or other formats "
-                f"are not read ({err})") from None
-        names = self.zip.namelist()
-        pkl = [n for n in names if n.endswith("data.pkl") and n.count("/") == 1]
-        if not pkl:
-            raise DamagedFileError(f"{path}: zip archive without a top-level */data.pkl (not a torch.save file)")
-        self.pkl = pkl[0]
-        self.prefix = self.pkl[: -len("data.pkl")]
-        self.names = set(names)
+@dataclass(frozen=True)
+class Checkpoint:
+    """A ``torch.save`` archive read by :func:`read_torch_checkpoint`: the unpickled object (its
+    tensors are views of the memory-mapped file) and the classes that became placeholders."""
 
-    def read(self, name: str) -> bytes:
-        try:
-            return self.zip.read(name)
-        except KeyError:
-            raise DamagedFileError(f"{self.path}: entry {name} is missing from the archive") from None
-        except (zipfile.BadZipFile, OSError, EOFError) as err:
-            raise DamagedFileError(f"{self.path}: entry {name} is damaged or truncated ({err})") from None
-
-    def read_storage(self, key: str) -> bytes:
-        return self.read(f"{self.prefix}data/{key}")
-
-    def close(self) -> None:
-        self.zip.close()
+    path: Path
+    obj: Any
+    placeholders: list[str]
 
 
-class TorchCheckpoint:
-    """The unpickled object of a ``torch.save`` archive (tensors as :class:`LazyTensor`) and the
-    class names that became placeholders. Keep it open while tensors are loaded."""
-
-    def __init__(self, path: str | os.PathLike):
-        self.path = Path(path)
-        self._reader = _ZipReader(self.path)
-        byteorder = self._reader.prefix + "byteorder"
-        if byteorder in self._reader.names and self._reader.read(byteorder).strip() not in (b"little", b""):
-            raise DamagedFileError(f"{self.path}: big-endian checkpoints are not supported")
-        unpickler = RestrictedUnpickler(io.BytesIO(self._reader.read(self._reader.pkl)), source=str(self.path),
-                                        storages=self._reader)
-        self.obj = _run(unpickler, str(self.path))
-        self.placeholders = sorted(unpickler.placeholders)
-
-    def close(self) -> None:
-        self._reader.close()
-
-    def __enter__(self) -> "TorchCheckpoint":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
+def _numpy_globals() -> list[tuple[Any, str]]:
+    """numpy arrays and scalars inside a checkpoint: torch's reader does not rebuild them; our
+    checked reconstructors do, and numpy's own ``__setstate__`` fills arrays and dtypes."""
+    pairs = [(fn, f"{m}.{n}") for (m, n), fn in _DATA_CALLS.items() if m != "_codecs"]
+    pairs.append((np.ndarray, "numpy.ndarray"))
+    for code in set(np.typecodes["All"]) - {"O"}:
+        kind = type(np.dtype(code))
+        pairs.append((kind, f"{kind.__module__}.{kind.__qualname__}"))
+    return pairs
 
 
-def read_torch_checkpoint(path: str | os.PathLike) -> TorchCheckpoint:
-    """Open a ``torch.save`` zip archive without running pickled code (see module docstring)."""
-    return TorchCheckpoint(path)
+# Plain-data globals torch's reader does not allow by default; the rest of _SAFE_CALLS it has.
+_CHECKPOINT_GLOBALS = [(frozenset, "builtins.frozenset"), (slice, "builtins.slice")] + _numpy_globals()
+# Lightning's dict subclass of hyper-parameters: read as the dict it is (torch's reader fills
+# only plain dicts).
+_AS_DICT = ("pytorch_lightning.utilities.parsing.AttributeDict", "lightning_fabric.utilities.data.AttributeDict",
+            "lightning.fabric.utilities.data.AttributeDict")
+_ZIP_MAGIC = b"PK\x03\x04"
 
 
-def materialize(obj: Any) -> Any:
-    """``obj`` with every :class:`LazyTensor` loaded (containers copied)."""
-    if isinstance(obj, LazyTensor):
-        return obj.load()
-    if isinstance(obj, dict):
-        return type(obj)((k, materialize(v)) for k, v in obj.items()) if isinstance(obj, OrderedDict) else \
-            {k: materialize(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [materialize(v) for v in obj]
-    if isinstance(obj, tuple):
-        return tuple(materialize(v) for v in obj)
-    return obj
+def read_torch_checkpoint(path: str | os.PathLike) -> Checkpoint:
+    """Read a ``torch.save`` zip archive without running pickled code (see module docstring)."""
+    path = Path(path)
+    source = str(path)
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: file not found") from None
+    except OSError as err:
+        raise DamagedFileError(f"{path}: cannot be read ({err})") from None
+    if head != _ZIP_MAGIC:
+        raise DamagedFileError(
+            f"{path}: not a PyTorch zip checkpoint (torch.save since PyTorch 1.6); legacy or other formats are "
+            f"not read (re-save it with torch.save from a current PyTorch)")
+    try:
+        found = torch.serialization.get_unsafe_globals_in_checkpoint(source)
+        allowed, placeholders = list(_CHECKPOINT_GLOBALS), []
+        for full in sorted(set(found) - {name for _, name in _CHECKPOINT_GLOBALS}):
+            module, name = _py3_name(*full.rsplit(".", 1))  # torch maps fewer Python 2 names
+            if f"{module}.{name}" in _AS_DICT:
+                allowed.append((dict, full))
+                continue
+            stand_in, is_class = _stand_in(module, name, source)
+            allowed.append((stand_in, full))
+            if is_class:
+                placeholders.append(f"{module}.{name}")
+        with torch.serialization.safe_globals(allowed):
+            obj = torch.load(source, map_location="cpu", weights_only=True, mmap=True)
+    except pickle.UnpicklingError as err:
+        raise UnsafePickleError(_refusal_message(source, err)) from None
+    except EOFError:
+        raise DamagedFileError(f"{path}: the pickle ends early (truncated file)") from None
+    except (RuntimeError, OSError, AssertionError) as err:
+        raise DamagedFileError(f"{path}: truncated or damaged checkpoint ({_first_line(err)})") from None
+    except (ValueError, TypeError, AttributeError, IndexError, KeyError) as err:
+        raise DamagedFileError(f"{path}: not a readable checkpoint ({type(err).__name__}: {_first_line(err)})") from None
+    return Checkpoint(path, obj, placeholders)
+
+
+def _first_line(err: BaseException) -> str:
+    return str(err).strip().split("\n", 1)[0]
+
+
+def _refusal_message(source: str, err: pickle.UnpicklingError) -> str:
+    """An :class:`UnsafePickleError` message for a load refused by our stand-ins or by torch's
+    reader (which re-raises the original, kept as ``__context__``, with advice to trust the file)."""
+    inner = err.__context__ if isinstance(err.__context__, pickle.UnpicklingError) else err
+    if isinstance(inner, UnsafePickleError):
+        msg = str(inner)
+        return msg if msg.startswith(source) else f"{source}: {msg}"
+    text = _first_line(inner).split(" Please use", 1)[0]  # not torch's advice to trust the file
+    found = re.search(r"GLOBAL (\S+) (?:was not an allowed|whose module)", text) or re.search(
+        r"(?:unrecognized function|but got) (.+)$", text)
+    what = (f"refers to {found[1]}, which this reader never imports or runs" if found
+            else "holds what torch's weights-only reader does not rebuild")
+    return f"{source}: the pickle {what}; the file is refused (torch's weights-only reader: {text})"
 
 
 def to_plain(obj: Any, depth: int = 0) -> Any:
@@ -558,7 +433,7 @@ def to_plain(obj: Any, depth: int = 0) -> Any:
         return "..."
     if obj is None or isinstance(obj, (bool, int, float, str)):
         return obj
-    if isinstance(obj, LazyTensor):
+    if isinstance(obj, torch.Tensor):
         return {"tensor": list(obj.shape), "dtype": str(obj.dtype).replace("torch.", "")}
     if isinstance(obj, np.ndarray):
         return obj.tolist() if obj.size <= 16 else {"array": list(obj.shape), "dtype": str(obj.dtype)}
