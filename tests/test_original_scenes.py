@@ -38,6 +38,7 @@ def test_the_scene_figures_of_an_observation():
     assert (f["object_cells"], f["pieces"], f["piece_cells"]) == (121, 2, 60)
     assert f["table_height_mm"] == pytest.approx(1.6, abs=1e-4) and f["table_gray"] == pytest.approx(40.0)
     assert f["empty_cells"] == pytest.approx(100 * 320 / (320 * 160))
+    assert "bowl_cells" not in f  # no bowl in this scene
     s = scene_stats.summarize([{**f, "oracle_success": 100.0}, {**f, "oracle_success": 0.0, "object_cells": 221}])
     assert s["object_cells"]["mean"] == 171 and s["object_cells"]["n"] == 2
     assert s["oracle_success"]["mean"] == 50 and s["oracle_success"]["low"] < 50 < s["oracle_success"]["high"]
@@ -57,3 +58,19 @@ def test_our_scenes_hold_the_originals_figures():
         cells, theirs = ours["object_cells"]["mean"], original["object_cells"]["mean"]
         assert abs(cells - theirs) <= 0.05 * theirs, (r["task"], cells, theirs)
         assert ours["empty_cells"]["high"] < 1.0, r["task"]
+
+
+@pytest.mark.slow
+def test_our_bowls_have_the_originals_profile():
+    """The bowls seen from above: footprint, the sloped wall's cells and the height of floor,
+    groove, wall and rim, against the 50 bowls of the original's place-red-in-green scenes."""
+    out = subprocess.run([sys.executable, str(BENCH), "--reference-figures", str(REFERENCE), "--tasks",
+                          "place-red-in-green", "--seeds", "1", "3", "--json"], capture_output=True, text=True,
+                         check=True, cwd=BENCH.parent)
+    (row,) = [json.loads(line) for line in out.stdout.splitlines() if line.startswith("{")]
+    ours, original = row["ours"], row["original"]
+    assert ours["oracle_success"]["mean"] == 100.0
+    assert ours["bowl_cells"]["mean"] == pytest.approx(original["bowl_cells"]["mean"], rel=0.05)
+    assert ours["bowl_wall_cells"]["mean"] == pytest.approx(original["bowl_wall_cells"]["mean"], rel=0.15)
+    for ring in ("bowl_floor_mm", "bowl_groove_mm", "bowl_wall_mm", "bowl_rim_mm"):
+        assert ours[ring]["mean"] == pytest.approx(original[ring]["mean"], abs=1.5), ring

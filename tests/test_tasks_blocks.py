@@ -197,8 +197,9 @@ def test_hanoi_disks_collide_like_the_originals_within_a_millimetre():
 
 
 def test_bowl_and_hanoi_disks_are_the_originals():
-    """The bowl's walls sit 2.7 cm off its origin like the original mesh (bounds x 0.413-0.536,
-    y -0.054-0.072 for a bowl at (0.5, 0)), 3.5 cm tall; Hanoi disks 3.0 / 3.5 / 4.0 cm outer
+    """The bowl's walls sit 2.7 cm off its origin like the original mesh's (centre (-2.55, 0.9) cm),
+    5.7 cm in radius and 3.6 cm tall (its profile seen from above is the original's:
+    ``test_original_scenes.py::test_our_bowls_have_the_originals_profile``); Hanoi disks 3.0 / 3.5 / 4.0 cm outer
     radius, 1.5 cm hole, 1 cm thick, 0.1 kg each, as drawn (their collision shapes are the
     original's too: the test above)."""
     from cliport.envs import assets
@@ -209,8 +210,9 @@ def test_bowl_and_hanoi_disks_are_the_originals():
         c = env.client
         bowl = c.loadURDF(assets.path("bowl"), [0.5, 0.0, 0.0], useFixedBase=True)
         lo, hi = (np.array(v) for v in c.getAABB(bowl))
-        assert np.allclose(lo[:2], (0.413, -0.054), atol=0.006) and np.allclose(hi[:2], (0.536, 0.072), atol=0.006)
-        assert hi[2] - max(lo[2], 0.0) == pytest.approx(0.035, abs=0.003)
+        assert np.allclose((lo[:2] + hi[:2]) / 2, (0.5 - 0.0255, 0.009), atol=0.001)
+        assert np.allclose((hi[:2] - lo[:2]) / 2, 0.057, atol=0.001)
+        assert hi[2] - max(lo[2], 0.0) == pytest.approx(0.036, abs=0.002)
         for i, outer in enumerate((0.030, 0.035, 0.040)):
             disk = c.loadURDF(assets.path(f"hanoi-disk{i}"), [0.5, 0.3, 0.1])
             assert c.getDynamicsInfo(disk, -1)[0] == pytest.approx(0.1)

@@ -353,29 +353,108 @@ def _small_block_asset():
     return _block("small-block", 0.01, 0.001, 0.5)
 
 
-#: outer radius, wall height, wall and bottom thickness of the bowl: the original bowl mesh is
-#: about 12.3 x 12.6 cm over all (rim 11.5 x 11.8 cm) and 3.5 cm tall
-BOWL_RADIUS, BOWL_HEIGHT, BOWL_WALL, BOWL_BOTTOM = 0.06, 0.035, 0.005, 0.004
+#: The bowl's top surface as the original's height maps show it, (radius, height) in metres from
+#: the centre out: a floor at about 7.8 mm that sinks to 6.5 mm in a groove at 37 mm, a wall
+#: rising at about 70 degrees from 41 to 53 mm, and a flat rim at 36 mm out to 57 mm
+#: (measured as median heights in 3 mm rings over the 50 bowls of the original's
+#: place-red-in-green val seeds 1-19; ``tests/test_tasks_blocks.py`` compares ours ring by ring).
+BOWL_PROFILE = ((0.0, 0.0079), (0.024, 0.0078), (0.030, 0.0075), (0.034, 0.0069), (0.0385, 0.0064),
+                (0.0412, 0.0068), (0.0447, 0.0120), (0.0477, 0.0204), (0.0507, 0.0290),
+                (0.0527, 0.0350), (0.0535, 0.0357), (0.0545, 0.0360), (0.0555, 0.0358),
+                (0.0562, 0.0352), (0.0568, 0.0342))
+#: outer radius and height of the bowl
+BOWL_RADIUS, BOWL_HEIGHT = BOWL_PROFILE[-1][0], max(z for _, z in BOWL_PROFILE)
 #: where the bowl's centre sits in its own frame: the original's meshes lie 2.7 cm off the
 #: origin that the tasks sample, score and place at (mesh bounds x 0.413-0.536, y -0.054-0.072
 #: for a bowl at (0.5, 0))
 BOWL_OFFSET = (-0.0255, 0.009)
 
 
+def revolved_mesh(profile, segments: int, centre=(0.0, 0.0)) -> str:
+    """OBJ text (with vertex normals) of the closed solid of revolution about the z axis whose
+    top surface follows ``profile`` ((radius, height) pairs from radius 0 outwards), with a
+    vertical outer wall down to z = 0 and a flat bottom, centred at ``centre``. Normals are
+    smooth along the profile except at corners sharper than 45 degrees."""
+    pts = [tuple(map(float, p)) for p in profile]
+    r_out = pts[-1][0]
+    outline = pts + [(r_out, 0.0), (0.0, 0.0)]  # top surface, outer wall, bottom back to the axis
+    seg_normals = []
+    for (r0, z0), (r1, z1) in zip(outline, outline[1:]):
+        length = math.hypot(r1 - r0, z1 - z0)
+        seg_normals.append((-(z1 - z0) / length, (r1 - r0) / length))
+    # one ring per outline point and adjoining segment side; corners get a ring for each side
+    rings = []  # (radius, height, normal_r, normal_z, segment index whose quads use this ring)
+    for i, (r, z) in enumerate(outline):
+        before = seg_normals[i - 1] if i > 0 else None
+        after = seg_normals[i] if i < len(seg_normals) else None
+        if before is not None and after is not None and before[0] * after[0] + before[1] * after[1] > math.cos(math.pi / 4):
+            nr, nz = before[0] + after[0], before[1] + after[1]
+            norm = math.hypot(nr, nz)
+            rings.append((i, r, z, (nr / norm, nz / norm)))
+        else:
+            for n in (before, after):
+                if n is not None:
+                    rings.append((i, r, z, n))
+    cx, cy = centre
+    verts, normals, faces = [], [], []
+    index = {}
+    for k, (_, r, z, (nr, nz)) in enumerate(rings):
+        for j in range(segments):
+            a = 2.0 * math.pi * j / segments
+            ca, sa = math.cos(a), math.sin(a)
+            index[k, j] = len(verts)
+            verts.append((cx + r * ca, cy + r * sa, z))
+            normals.append((nr * ca, nr * sa, nz))
+    # the quads of segment s join the last ring of point s with the first ring of point s + 1
+    for s in range(len(outline) - 1):
+        k0 = max(k for k, ring in enumerate(rings) if ring[0] == s)
+        k1 = min(k for k, ring in enumerate(rings) if ring[0] == s + 1)
+        for j in range(segments):
+            j1 = (j + 1) % segments
+            a, b, c, d = index[k0, j], index[k1, j], index[k1, j1], index[k0, j1]
+            if outline[s][0] == 0.0:  # a fan around the axis
+                faces.append((a, b, c))
+            elif outline[s + 1][0] == 0.0:
+                faces.append((a, b, d))
+            else:
+                faces += [(a, b, c), (a, c, d)]
+    lines = [f"v {vec(v)}" for v in verts] + [f"vn {vec(n)}" for n in normals]
+    lines += ["f " + " ".join(f"{i + 1}//{i + 1}" for i in f) for f in faces]
+    return "\n".join(lines) + "\n"
+
+
+def _slope_slabs(inner, outer, thickness: float, segments: int):
+    """Thin boxes along the cone from ``inner`` (radius, height) up to ``outer``: [(size, xyz, rpy)]."""
+    (r0, z0), (r1, z1) = inner, outer
+    length = math.hypot(r1 - r0, z1 - z0)
+    pitch = math.atan2(r1 - r0, z1 - z0)  # tilts the slab's long (z) axis outwards
+    chord = 2.0 * r1 * math.tan(math.pi / segments)
+    rm, zm = 0.5 * (r0 + r1), 0.5 * (z0 + z1)
+    out = []
+    for k in range(segments):
+        a = 2.0 * math.pi * k / segments
+        out.append(((thickness, chord, length), (rm * math.cos(a), rm * math.sin(a), zm), (0.0, pitch, a)))
+    return out
+
+
 @register("bowl")
 def _bowl():
-    """Open bowl: a bottom disc and a ring of 20 wall boxes around ``BOWL_OFFSET``; origin on
-    the bottom face, inertial origin (-0.01, 0, 0.02) as the original's."""
+    """Open bowl: a mesh of revolution with the original's profile (:data:`BOWL_PROFILE`) around
+    ``BOWL_OFFSET``, colliding as a floor disc, a ring of slabs along the sloped inner wall and
+    a ring of boxes under the rim; origin on the bottom face, inertial origin (-0.01, 0, 0.02) as
+    the original's."""
     ox, oy = BOWL_OFFSET
-    parts = []
-    bottom = cylinder_geometry(BOWL_RADIUS, BOWL_BOTTOM)
-    parts.append(visual(bottom, (ox, oy, BOWL_BOTTOM / 2), rgba=WHITE))
-    parts.append(collision(bottom, (ox, oy, BOWL_BOTTOM / 2)))
-    for size, xyz, rpy in ring_boxes(BOWL_RADIUS - BOWL_WALL, BOWL_RADIUS, 0.0, BOWL_HEIGHT, 20):
-        xyz = (xyz[0] + ox, xyz[1] + oy, xyz[2])
-        parts.append(visual(box_geometry(size), xyz, rpy, rgba=WHITE))
-        parts.append(collision(box_geometry(size), xyz, rpy))
-    return {"bowl.urdf": single_link("bowl", parts, mass=0.1, friction=1.0, inertia=(2e-4, 2e-4, 3e-4), com=(-0.01, 0, 0.02))}
+    mesh = revolved_mesh(BOWL_PROFILE, 48, centre=(ox, oy))
+    parts = [visual('<mesh filename="bowl-shell.obj" scale="1 1 1"/>', rgba=WHITE)]
+    floor_r, floor_z = 0.042, 0.0072
+    parts.append(collision(cylinder_geometry(floor_r, floor_z), (ox, oy, floor_z / 2)))
+    for size, xyz, rpy in _slope_slabs((0.0412, 0.0068), (0.0527, 0.0355), 0.003, 24):
+        parts.append(collision(box_geometry(size), (xyz[0] + ox, xyz[1] + oy, xyz[2]), rpy))
+    for size, xyz, rpy in ring_boxes(0.052, BOWL_RADIUS, 0.0, BOWL_HEIGHT, 24):
+        parts.append(collision(box_geometry(size), (xyz[0] + ox, xyz[1] + oy, xyz[2]), rpy))
+    return {"bowl.urdf": single_link("bowl", parts, mass=0.1, friction=1.0, inertia=(2e-4, 2e-4, 3e-4),
+                                     com=(-0.01, 0, 0.02)),
+            "bowl-shell.obj": mesh}
 
 
 @register("stacking-stand")

@@ -15,7 +15,7 @@ import numpy as np
 
 from .renderers import OBJECT_HEIGHT
 
-__all__ = ["MIN_PIECE_CELLS", "observation_figures", "oracle_figures", "summarize", "FIGURES"]
+__all__ = ["MIN_PIECE_CELLS", "observation_figures", "bowl_figures", "oracle_figures", "summarize", "FIGURES"]
 
 #: Connected object regions smaller than this many cells are rendering specks, not pieces.
 MIN_PIECE_CELLS = 10
@@ -25,7 +25,17 @@ FIGURES = {
     "oracle_success": "%", "actions": "per episode", "object_cells": "cells", "pieces": "count",
     "piece_cells": "cells (median piece)", "object_gray": "0-255", "table_gray": "0-255",
     "table_height_mm": "mm", "empty_cells": "%",
+    "bowl_cells": "cells per bowl", "bowl_wall_cells": "cells at 10-30 mm per bowl", "bowl_floor_mm": "mm",
+    "bowl_groove_mm": "mm", "bowl_wall_mm": "mm", "bowl_rim_mm": "mm",
 }
+
+#: Height-map cell size (m): 0.5 m over 160 cells.
+CELL = 0.003125
+#: Rings of a bowl, (inner, outer) radius in metres from its footprint's centre, for
+#: :func:`bowl_figures`: the floor, the groove at the wall's foot, the middle of the sloped
+#: wall, and the rim.
+BOWL_RINGS = {"bowl_floor_mm": (0.0, 0.030), "bowl_groove_mm": (0.033, 0.039), "bowl_wall_mm": (0.042, 0.048),
+              "bowl_rim_mm": (0.051, 0.055)}
 
 
 def observation_figures(color, height) -> dict[str, float]:
@@ -45,7 +55,7 @@ def observation_figures(color, height) -> dict[str, float]:
     sizes = np.bincount(labels.ravel())[1:] if n else np.zeros(0, dtype=np.int64)
     sizes = sizes[sizes >= MIN_PIECE_CELLS]
     gray = color.mean(axis=-1)
-    return {
+    figures = {
         "object_cells": float(objects.sum()),
         "pieces": float(sizes.size),
         "piece_cells": float(np.median(sizes)) if sizes.size else 0.0,
@@ -54,6 +64,41 @@ def observation_figures(color, height) -> dict[str, float]:
         "table_height_mm": 1000.0 * float(np.median(height[table])) if table.any() else 0.0,
         "empty_cells": 100.0 * float(empty.mean()),
     }
+    figures.update(bowl_figures(height))
+    return figures
+
+
+def bowl_figures(height) -> dict[str, float]:
+    """The profile of the bowls in one height map (metres), averaged over its bowls; empty when
+    it shows none. A bowl is an 8-connected piece of 700-1600 cells above :data:`OBJECT_HEIGHT`
+    that rises to 25-45 mm (a block is 164 cells, a bowl about 1100); its centre is the centroid
+    of its cells. Figures: cells of the piece (``bowl_cells``), cells within 7 cm of the centre
+    between 10 and 30 mm high (``bowl_wall_cells``: the sloped inner wall), and the median
+    height in each ring of :data:`BOWL_RINGS` (mm)."""
+    from scipy import ndimage
+
+    height = np.asarray(height, dtype=np.float64)
+    labels, n = ndimage.label(height > OBJECT_HEIGHT, structure=np.ones((3, 3), dtype=bool))
+    if not n:
+        return {}
+    sizes = np.bincount(labels.ravel())
+    tops = ndimage.maximum(height, labels, index=np.arange(n + 1))
+    rows, cols = np.indices(height.shape)
+    per_bowl = []
+    for k in range(1, n + 1):
+        if not (700 < sizes[k] < 1600 and 0.025 <= tops[k] <= 0.045):
+            continue
+        mask = labels == k
+        radius = np.hypot(rows - rows[mask].mean(), cols - cols[mask].mean()) * CELL
+        near = radius < 0.07
+        figures = {"bowl_cells": float(sizes[k]),
+                   "bowl_wall_cells": float(((height > 0.010) & (height < 0.030) & near).sum())}
+        for name, (r0, r1) in BOWL_RINGS.items():
+            figures[name] = 1000.0 * float(np.median(height[(radius >= r0) & (radius < r1)]))
+        per_bowl.append(figures)
+    if not per_bowl:
+        return {}
+    return {name: float(np.mean([b[name] for b in per_bowl])) for name in per_bowl[0]}
 
 
 def oracle_figures(env, seed: int) -> tuple[dict[str, float], dict[str, Any]]:
