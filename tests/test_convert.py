@@ -303,6 +303,20 @@ def test_a_truncated_file_names_itself(tmp_path, keep):
     assert "truncated" in str(err.value) or "damaged" in str(err.value)
 
 
+def test_a_flipped_byte_inside_a_tensor_is_caught(tmp_path):
+    path = tmp_path / "model.ckpt"
+    weights = torch.arange(4096, dtype=torch.float32)
+    torch.save({"state_dict": {"w": weights}}, path)
+    data = bytearray(path.read_bytes())
+    at = bytes(data).find(weights[1000:1004].numpy().tobytes())  # the tensor's bytes, stored uncompressed
+    assert at > 0
+    data[at] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(DamagedFileError, match="CRC") as err:
+        read_torch_checkpoint(path)
+    assert str(path) in str(err.value)
+
+
 def test_not_a_checkpoint(tmp_path):
     path = tmp_path / "notes.ckpt"
     path.write_text("hello")

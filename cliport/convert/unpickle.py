@@ -25,6 +25,7 @@ import io
 import os
 import pickle
 import re
+import zipfile
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
@@ -382,6 +383,15 @@ def read_torch_checkpoint(path: str | os.PathLike) -> Checkpoint:
         raise DamagedFileError(
             f"{path}: not a PyTorch zip checkpoint (torch.save since PyTorch 1.6); legacy or other formats are "
             f"not read (re-save it with torch.save from a current PyTorch)")
+    # torch's mapped reader does not check the entries' CRCs: a flipped byte inside a tensor would
+    # load as a wrong weight, so every entry is checked first (one read of the file).
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError) as err:
+        raise DamagedFileError(f"{path}: truncated or damaged checkpoint ({_first_line(err)})") from None
+    if bad is not None:
+        raise DamagedFileError(f"{path}: damaged checkpoint (entry {bad} fails its CRC check)")
     try:
         found = torch.serialization.get_unsafe_globals_in_checkpoint(source)
         allowed, placeholders = list(_CHECKPOINT_GLOBALS), []
