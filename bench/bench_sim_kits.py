@@ -1,7 +1,8 @@
 """Oracle success rate and simulation speed of the kit, shape and object packing tasks.
 
 Prints one JSON line per episode (score, steps, wall and CPU seconds of the reset and per
-action) and one summary line per task (success rate, seconds per reset, seconds per oracle step,
+action, and how far each released object moved between its release and the end of the
+primitive: the drag of the retreating tip) and one summary line per task (success rate, seconds per reset, seconds per oracle step,
 episodes per minute). CPU seconds are given beside wall seconds because on a shared machine the
 wall clock also counts other processes. Run it by hand, never inside tests.
 
@@ -20,6 +21,8 @@ import json
 import os
 import sys
 import time
+
+import numpy as np
 
 from _machine import cpu_name
 
@@ -55,18 +58,37 @@ def _clock():
     return time.perf_counter(), time.process_time()
 
 
+def _watch_releases(env) -> list:
+    """Record (body, position) of the held object at each of the gripper's releases."""
+    ee, released = env.ee, []
+    release = type(ee).release
+
+    def recording_release():
+        if ee.held is not None:
+            released.append((ee.held, np.asarray(env.client.getBasePositionAndOrientation(ee.held)[0])))
+        release(ee)
+
+    ee.release = recording_release
+    return released
+
+
 def run_episode(env, seed: int) -> dict:
     w0, c0 = _clock()
     _, info = env.reset(seed=seed)
     w1, c1 = _clock()
     lang_goal = info["lang_goal"]
-    steps, failure = 0, None
+    steps, failure, drags = 0, None, []
+    released = _watch_releases(env)
     for _ in range(info["max_steps"]):
         action = env.oracle_action()
         if action is None:
             failure = "oracle gave no action"
             break
+        released.clear()
         _, _, terminated, truncated, info = env.step(action)
+        for body, at_release in released[-1:]:
+            now = np.asarray(env.client.getBasePositionAndOrientation(body)[0])
+            drags.append(round(1000.0 * float(np.linalg.norm(now[:2] - at_release[:2])), 2))
         steps += 1
         failure = info.get("failure", failure)
         if terminated or truncated:
@@ -77,7 +99,7 @@ def run_episode(env, seed: int) -> dict:
             "reset_s": round(w1 - w0, 3), "reset_cpu_s": round(c1 - c0, 3),
             "step_s": round((w2 - w1) / max(steps, 1), 3), "step_cpu_s": round((c2 - c1) / max(steps, 1), 3),
             "episode_s": round(w2 - w0, 3), "episode_cpu_s": round(c2 - c0, 3),
-            "sim_steps": int(info["sim_steps"]), "failure": failure}
+            "sim_steps": int(info["sim_steps"]), "failure": failure, "release_drag_mm": drags}
 
 
 def _mean(rows, key, weight=None):
@@ -119,6 +141,7 @@ def main(argv=None) -> int:
             "episodes": len(rows), "successes": sum(r["success"] for r in rows),
             "mean_score": round(sum(r["score"] for r in rows) / max(len(rows), 1), 4),
             "mean_steps": _mean(rows, "steps"),
+            "max_release_drag_mm": max((d for r in rows for d in r["release_drag_mm"]), default=None),
             "s_per_reset": _mean(rows, "reset_s"), "cpu_s_per_reset": _mean(rows, "reset_cpu_s"),
             "s_per_step": _mean(rows, "step_s", "steps"), "cpu_s_per_step": _mean(rows, "step_cpu_s", "steps"),
             "episodes_per_min": round(60 * len(rows) / wall, 3) if wall else None,

@@ -106,9 +106,10 @@ class PackingObjects(Task):
     (built-in objects: largest extent = largest leaf side x this)."""
 
     max_steps = 6
-    #: lift, carry and retreat at 0.004 (the core default 0.01 retreats 9 mm per step right after the
-    #: release, and the tip, still touching the object, drags it by 1-4 cm)
-    primitive_options = {"speed": 0.004}
+    #: the original's pick-and-place speed (0.01): the primitive leaves a released object at 1 mm
+    #: per step for its first 2 cm, so the tip no longer drags it (docs/deviations.md, "Carry
+    #: speed"); ``primitive_options={"speed": 0.004}`` gives the slower carry used before
+    primitive_options: dict = {}
     completion = "done packing objects."
     catalog: str = "builtin"
     split: str = "seen"
