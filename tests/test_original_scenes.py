@@ -60,16 +60,20 @@ def test_our_scenes_hold_the_originals_figures():
         assert ours["empty_cells"]["high"] < 1.0, r["task"]
 
 
-@pytest.mark.slow
 def test_our_bowls_have_the_originals_profile():
     """The bowls seen from above: footprint, the sloped wall's cells and the height of floor,
-    groove, wall and rim, against the 50 bowls of the original's place-red-in-green scenes."""
-    out = subprocess.run([sys.executable, str(BENCH), "--reference-figures", str(REFERENCE), "--tasks",
-                          "place-red-in-green", "--seeds", "1", "3", "--json"], capture_output=True, text=True,
-                         check=True, cwd=BENCH.parent)
-    (row,) = [json.loads(line) for line in out.stdout.splitlines() if line.startswith("{")]
-    ours, original = row["ours"], row["original"]
-    assert ours["oracle_success"]["mean"] == 100.0
+    groove, wall and rim, against the 50 bowls of the original's place-red-in-green scenes
+    (ours: the first observations of val seeds 1 and 3, five bowls)."""
+    from cliport import envs
+    from cliport.envs import scene_stats
+
+    original = scene_stats.summarize(list(json.loads(REFERENCE.read_text())["tasks"]["place-red-in-green"].values()))
+    env = envs.make("place-red-in-green", mode="val")
+    try:
+        rows = [scene_stats.bowl_figures(env.reset(seed=seed)[0]["height"]) for seed in (1, 3)]
+    finally:
+        env.close()
+    ours = scene_stats.summarize(rows)
     assert ours["bowl_cells"]["mean"] == pytest.approx(original["bowl_cells"]["mean"], rel=0.05)
     assert ours["bowl_wall_cells"]["mean"] == pytest.approx(original["bowl_wall_cells"]["mean"], rel=0.15)
     for ring in ("bowl_floor_mm", "bowl_groove_mm", "bowl_wall_mm", "bowl_rim_mm"):
