@@ -158,6 +158,12 @@ def _number(value) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
+def _check_train(train: dict, path: Path, where: str) -> None:
+    _check_keys(train, TRAIN_KEYS, path, where)
+    if "lr" in train and not (_number(train["lr"]) and train["lr"] > 0):
+        raise _err(path, f"{where}.lr", f"expected a positive learning rate, got {train['lr']!r}")
+
+
 def _paper_scores(raw, path: Path, labels: set[str], tasks: set[str]) -> dict:
     """Check the ``paper`` block of the file's top level; returns label -> task -> demos -> score."""
     if raw is None:
@@ -250,7 +256,7 @@ def load_table(path: str | Path, scale: str | None = None) -> Table:
             raise _err(path, where, "expected a mapping with at least 'preset'")
         _check_keys(r, ROW_KEYS, path, where)
         train = r.get("train") or {}
-        _check_keys(train, TRAIN_KEYS, path, f"{where}.train")
+        _check_train(train, path, f"{where}.train")
         rows.append(Row(label=str(r.get("label", r["preset"])), preset=str(r["preset"]),
                         overrides=_overrides_list(r.get("overrides"), path, f"{where}.overrides"),
                         train_task=r.get("train_task"), train=dict(train),
@@ -262,7 +268,7 @@ def load_table(path: str | Path, scale: str | None = None) -> Table:
     if len(set(labels)) != len(labels):
         raise _err(path, "rows", "row labels must be unique")
     train = dict(node.get("train") or {})
-    _check_keys(train, TRAIN_KEYS, path, "train")
+    _check_train(train, path, "train")
     if "steps" not in train:
         raise _err(path, "train.steps", "missing")
     ev = dict(node.get("eval") or {})

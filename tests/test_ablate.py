@@ -211,6 +211,8 @@ def test_bad_table_files_name_the_field(tmp_path):
         ({**good, "demos": [0]}, "demos: expected positive"),
         ({k: v for k, v in good.items() if k != "tasks"}, "tasks: missing"),
         ({**good, "data": {"renderer": "opengl"}}, "data.renderer: expected one of auto, egl, tiny"),
+        ({**good, "train": {"steps": 2, "lr": "fast"}}, "train.lr: expected a positive learning rate"),
+        ({**good, "rows": [{"preset": "transporter", "train": {"lr": 0}}]}, r"rows\[0\].train.lr: expected a positive"),
     ]
     for i, (node, message) in enumerate(cases):
         path = tmp_path / f"t{i}.yaml"
@@ -282,6 +284,9 @@ def test_the_header_says_scale_recipe_episodes_machine_and_time(tmp_path):
     assert (tmp_path / "curves.png").read_bytes()[:4] == b"\x89PNG"
     smoke = ablate.markdown_table(ablate.load_table(ROOT / "ablations" / "demo_conditioned.yaml", "smoke"), [])
     assert "near 0 are expected" in smoke and cpu_name() in smoke
+    assert "learning rate" not in md  # the paper's rate is not worth a word; another one is
+    table.train["lr"] = 5e-4
+    assert "Adam's learning rate 0.0005 (the paper's: 1e-4)" in ablate.markdown_table(table, cells)
 
 
 def test_rows_without_their_pretrained_weights_fall_back_and_say_so(tmp_path, capsys):
