@@ -357,7 +357,7 @@ def _small_block_asset():
 #: the centre out: a floor at about 7.8 mm that sinks to 6.5 mm in a groove at 37 mm, a wall
 #: rising at about 70 degrees from 41 to 53 mm, and a flat rim at 36 mm out to 57 mm
 #: (measured as median heights in 3 mm rings over the 50 bowls of the original's
-#: place-red-in-green val seeds 1-19; ``tests/test_tasks_blocks.py`` compares ours ring by ring).
+#: place-red-in-green val seeds 1-19; ``tests/test_original_scenes.py`` compares ours ring by ring).
 BOWL_PROFILE = ((0.0, 0.0079), (0.024, 0.0078), (0.030, 0.0075), (0.034, 0.0069), (0.0385, 0.0064),
                 (0.0412, 0.0068), (0.0447, 0.0120), (0.0477, 0.0204), (0.0507, 0.0290),
                 (0.0527, 0.0350), (0.0535, 0.0357), (0.0545, 0.0360), (0.0555, 0.0358),
@@ -365,8 +365,8 @@ BOWL_PROFILE = ((0.0, 0.0079), (0.024, 0.0078), (0.030, 0.0075), (0.034, 0.0069)
 #: outer radius and height of the bowl
 BOWL_RADIUS, BOWL_HEIGHT = BOWL_PROFILE[-1][0], max(z for _, z in BOWL_PROFILE)
 #: where the bowl's centre sits in its own frame: the original's meshes lie 2.7 cm off the
-#: origin that the tasks sample, score and place at (mesh bounds x 0.413-0.536, y -0.054-0.072
-#: for a bowl at (0.5, 0))
+#: origin that the tasks sample, score and place at (the centre of the mesh's bounds, x 0.413-0.536,
+#: y -0.054-0.072 for a bowl at (0.5, 0))
 BOWL_OFFSET = (-0.0255, 0.009)
 
 
@@ -383,7 +383,7 @@ def revolved_mesh(profile, segments: int, centre=(0.0, 0.0)) -> str:
         length = math.hypot(r1 - r0, z1 - z0)
         seg_normals.append((-(z1 - z0) / length, (r1 - r0) / length))
     # one ring per outline point and adjoining segment side; corners get a ring for each side
-    rings = []  # (radius, height, normal_r, normal_z, segment index whose quads use this ring)
+    rings = []  # (outline point index, radius, height, (normal_r, normal_z))
     for i, (r, z) in enumerate(outline):
         before = seg_normals[i - 1] if i > 0 else None
         after = seg_normals[i] if i < len(seg_normals) else None

@@ -13,6 +13,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from ..geometry import PIXEL_SIZE
 from .renderers import OBJECT_HEIGHT
 
 __all__ = ["MIN_PIECE_CELLS", "observation_figures", "bowl_figures", "oracle_figures", "summarize", "FIGURES"]
@@ -29,8 +30,6 @@ FIGURES = {
     "bowl_groove_mm": "mm", "bowl_wall_mm": "mm", "bowl_rim_mm": "mm",
 }
 
-#: Height-map cell size (m): 0.5 m over 160 cells.
-CELL = 0.003125
 #: Rings of a bowl, (inner, outer) radius in metres from its footprint's centre, for
 #: :func:`bowl_figures`: the floor, the groove at the wall's foot, the middle of the sloped
 #: wall, and the rim.
@@ -64,21 +63,24 @@ def observation_figures(color, height) -> dict[str, float]:
         "table_height_mm": 1000.0 * float(np.median(height[table])) if table.any() else 0.0,
         "empty_cells": 100.0 * float(empty.mean()),
     }
-    figures.update(bowl_figures(height))
+    figures.update(bowl_figures(height, (labels, n)))
     return figures
 
 
-def bowl_figures(height) -> dict[str, float]:
+def bowl_figures(height, pieces=None) -> dict[str, float]:
     """The profile of the bowls in one height map (metres), averaged over its bowls; empty when
     it shows none. A bowl is an 8-connected piece of 700-1600 cells above :data:`OBJECT_HEIGHT`
     that rises to 25-45 mm (a block is 164 cells, a bowl about 1100); its centre is the centroid
     of its cells. Figures: cells of the piece (``bowl_cells``), cells within 7 cm of the centre
     between 10 and 30 mm high (``bowl_wall_cells``: the sloped inner wall), and the median
-    height in each ring of :data:`BOWL_RINGS` (mm)."""
+    height in each ring of :data:`BOWL_RINGS` (mm). ``pieces``: the ``(labels, count)`` of
+    ``scipy.ndimage.label`` on those cells, when the caller has them already."""
     from scipy import ndimage
 
     height = np.asarray(height, dtype=np.float64)
-    labels, n = ndimage.label(height > OBJECT_HEIGHT, structure=np.ones((3, 3), dtype=bool))
+    if pieces is None:
+        pieces = ndimage.label(height > OBJECT_HEIGHT, structure=np.ones((3, 3), dtype=bool))
+    labels, n = pieces
     if not n:
         return {}
     sizes = np.bincount(labels.ravel())
@@ -89,7 +91,7 @@ def bowl_figures(height) -> dict[str, float]:
         if not (700 < sizes[k] < 1600 and 0.025 <= tops[k] <= 0.045):
             continue
         mask = labels == k
-        radius = np.hypot(rows - rows[mask].mean(), cols - cols[mask].mean()) * CELL
+        radius = np.hypot(rows - rows[mask].mean(), cols - cols[mask].mean()) * PIXEL_SIZE
         near = radius < 0.07
         figures = {"bowl_cells": float(sizes[k]),
                    "bowl_wall_cells": float(((height > 0.010) & (height < 0.030) & near).sum())}
