@@ -3,13 +3,16 @@
 For each demo count (and each preset) this trains one run with checkpoints at step 0 (the
 untrained policy: the floor of the curve) and at ``--save-steps``, scores every checkpoint on
 the same stored val scenes, and prints one JSON line per checkpoint (with the machine, the
-switches and the training seconds up to that checkpoint). Curves are written to
+switches and the training seconds up to that checkpoint); ``--paper TABLE`` adds the paper's
+score of each curve's cell from a table file, and draws it. Curves are written to
 ``OUT/<preset>-<task>-n<demos>/curve.jsonl`` and ``curve.png``, and all curves of the call to
 ``OUT/<name>.png`` and ``OUT/<name>.jsonl``. Runs resume: calling again with more steps extends
 the curves without redoing finished checkpoints or scored scenes.
 
     python bench/bench_learning.py --preset transporter --task block-insertion --demos 1 10 \
         --steps 1000 --save-steps 100 250 500 1000 --episodes 20 --amp bf16 --channels-last
+    python bench/bench_learning.py --preset transporter --task packing-boxes --demos 10 --steps 300 \
+        --save-steps 100 200 --episodes 10 --paper ablations/demo_conditioned.yaml
     python bench/bench_learning.py --preset cliport transporter --task put-block-in-bowl-seen-colors \
         --demos 10 --steps 400 --set-cliport streams.semantic.vision.weights=null \
         --set-cliport streams.semantic.text.weights=null
@@ -51,13 +54,17 @@ def main(argv=None) -> int:
     add_output(p, "output folder: a run folder per preset and demo count, the combined plot "
                   "(default %(default)s)", default="bench-runs/learning")
     add_data_root(p, "where the demos go and are reused from (default: OUT/data)", default=None)
+    p.add_argument("--paper", default=None, metavar="TABLE",
+                   help="a table file (ablations/*.yaml): draw the paper's score of each curve's cell")
+    p.add_argument("--paper-row", default=None, metavar="LABEL",
+                   help="the table's row to take it from (default: the first single-task row of the preset)")
     p.add_argument("--name", default=None, help="file name of the combined plot (default from task)")
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
 
     from cliport.allocator import retain_freed_memory
-    from cliport.learning import learning_curve, plot_curves
+    from cliport.learning import learning_curve, paper_reference, plot_curves
 
     retain_freed_memory()
     out = Path(args.out)
@@ -66,12 +73,15 @@ def main(argv=None) -> int:
     for preset in args.preset:
         overrides = list(args.sets) + ([] if preset == "transporter" else list(args.sets_cliport))
         for demos in args.demos:
+            reference = (None if args.paper is None
+                         else paper_reference(args.paper, preset, args.task, demos, row=args.paper_row))
             t0 = time.perf_counter()
             records = learning_curve(preset, args.task, demos, args.steps, out / f"{preset}-{args.task}-n{demos}",
                                      save_steps=args.save_steps, episodes=args.episodes, split=args.split,
                                      overrides=overrides or None, data_dir=data_dir, seed=args.seed,
                                      batch_size=args.batch_size, amp=args.amp, channels_last=args.channels_last,
-                                     label=f"{preset} n={demos}", progress=sys.stderr.isatty(), lr=args.lr)
+                                     label=f"{preset} n={demos}", progress=sys.stderr.isatty(), lr=args.lr,
+                                     reference=reference)
             for r in records:
                 print(json.dumps({"bench": "learning", "device": device_name("cpu"),
                                   "threads": torch.get_num_threads(), **r}), flush=True)

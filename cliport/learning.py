@@ -24,7 +24,7 @@ from typing import Sequence
 from cliport import checkpoint as ckpt
 from cliport.intervals import score_interval
 
-__all__ = ["learning_curve", "plot_curves", "read_curve", "ensure_split"]
+__all__ = ["learning_curve", "plot_curves", "read_curve", "ensure_split", "paper_reference"]
 
 
 def ensure_split(data_dir: Path, task: str, split: str, n: int, workers: int = 1, progress: bool = True) -> list[int]:
@@ -66,13 +66,14 @@ def learning_curve(preset: str | dict, task: str, demos: int, steps: int, out: s
                    overrides: Sequence[str] | None = None, data_dir: str | Path | None = None,
                    seed: int = 0, batch_size: int = 1, amp: str | None = None, channels_last: bool = False,
                    augment: bool = True, eval_workers: int = 1, label: str | None = None,
-                   progress: bool = True, lr: float | None = None) -> list[dict]:
+                   progress: bool = True, lr: float | None = None, reference: dict | None = None) -> list[dict]:
     """Train and score one curve (see the module docstring); returns its records, step 0 first.
 
     ``split`` is where the checkpoints are scored: ``val`` (the paper's selection split),
     ``test``, or ``train`` (the demonstrations' own scenes: an overfitting check).
     ``augment=False`` trains without the SE(2) augmentation (for overfitting checks).
     ``lr`` is Adam's learning rate (default: the paper's).
+    ``reference`` (from :func:`paper_reference`) is added to every record and drawn.
     """
     from cliport import evaluate as ev
     from cliport import train as tr
@@ -123,11 +124,43 @@ def learning_curve(preset: str | dict, task: str, demos: int, steps: int, out: s
             "train_seconds": None if per_step is None else per_step * step,
             "overrides": list(overrides or []), "amp": amp, "channels_last": bool(channels_last),
             "batch_size": int(batch_size), "seed": int(seed), "augment": bool(augment),
+            **(reference or {}),
         })
     records.sort(key=lambda r: r["step"])
     ckpt.atomic_write_bytes(out / "curve.jsonl", "".join(json.dumps(r) + "\n" for r in records).encode())
     plot_curves([records], out / "curve.png")
     return records
+
+
+def paper_reference(table_file: str | Path, preset: str, task: str, demos: int,
+                    row: str | None = None) -> dict | None:
+    """The paper's score for ``preset`` on ``task`` with ``demos`` demonstrations, from a table
+    file: ``{"paper": score, "paper_steps": steps, "paper_row": label, "paper_table": name}``, or
+    None where the paper reports no such cell. ``row`` names the table's row; by default the first
+    single-task row (no ``train_task``) whose preset is ``preset``."""
+    from cliport.ablate import TableError, load_table
+
+    table = load_table(table_file)
+    if row is not None:
+        rows = [r for r in table.rows if r.label == row]
+        if not rows:
+            raise TableError(f"{table_file}: no row labelled {row!r} (rows: "
+                             f"{', '.join(r.label for r in table.rows)})")
+    else:
+        rows = [r for r in table.rows if r.preset == preset and r.train_task is None]
+    if not rows:
+        return None
+    score = table.paper_score(rows[0], task, int(demos))
+    if score is None:
+        return None
+    return {"paper": float(score), "paper_steps": table.paper_steps, "paper_row": rows[0].paper_label,
+            "paper_table": table.name}
+
+
+def _steps_text(steps: int | None) -> str:
+    if not steps:
+        return ""
+    return f", {steps // 1000}K steps" if steps >= 1000 and steps % 1000 == 0 else f", {steps} steps"
 
 
 def plot_curves(curves: Sequence[Sequence[dict]], path: str | Path, title: str | None = None) -> Path:
@@ -148,6 +181,12 @@ def plot_curves(curves: Sequence[Sequence[dict]], path: str | Path, title: str |
         if all("ci95" in r for r in records):  # the 95 % interval of each point (cliport.intervals)
             ax.fill_between(xs, [r["ci95"][0] for r in records], [r["ci95"][1] for r in records],
                             color=line.get_color(), alpha=0.15, linewidth=0)
+        ref = records[-1]
+        if ref.get("paper") is not None:  # the paper's reported score, where it was trained far longer
+            ax.axhline(ref["paper"], color=line.get_color(), linestyle="--", linewidth=0.8, alpha=0.7)
+            ax.plot([xs[-1]], [ref["paper"]], marker="o", markersize=8, markerfacecolor="none",
+                    color=line.get_color(), linestyle="none",
+                    label=f"paper, {ref['demos']} demos: {ref['paper']:.1f}{_steps_text(ref.get('paper_steps'))}")
     ax.set_xlabel("training steps")
     ax.set_ylabel("mean score (%)")
     ax.set_ylim(-5, 105)

@@ -384,3 +384,31 @@ def test_runner_goes_through_the_four_phases_and_resumes(tmp_path):
     again = ablate.run_table(table, out, progress=False)
     assert {p: p.stat().st_mtime_ns for p in stamp} == stamp
     assert [c for c in again if c["status"] == "done"][0]["test"] == score
+
+
+def test_paper_reference_reads_the_cell_from_a_table_file_and_is_drawn(tmp_path):
+    from cliport.learning import paper_reference, plot_curves
+
+    table = ROOT / "ablations" / "demo_conditioned.yaml"
+    ref = paper_reference(table, "transporter", "packing-boxes", 10)
+    assert ref == {"paper": 96.0, "paper_steps": 201000, "paper_row": "Transporter",
+                   "paper_table": "demo_conditioned"}
+    assert paper_reference(table, "transporter", "block-insertion", 1)["paper"] == 97.0
+    assert paper_reference(table, "cliport_nolang", "towers-of-hanoi", 10)["paper"] == 99.0
+    assert paper_reference(table, "transporter", "sweeping-piles", 10, row="Transporter (multi)")["paper"] == 97.0
+    assert paper_reference(table, "transporter", "put-block-in-bowl-seen-colors", 10) is None  # not in this table
+    assert paper_reference(table, "transporter", "block-insertion", 3) is None  # no such demo count
+    with pytest.raises(ablate.TableError, match=r"demo_conditioned\.yaml: no row labelled 'Nope'"):
+        paper_reference(table, "transporter", "block-insertion", 10, row="Nope")
+    # A record that carries the reference gets the paper's point drawn beside the curve.
+    records = [{"label": "transporter n=10", "demos": 10, "split": "val", "episodes": 10, "step": s,
+                "score": v, "ci95": [max(0.0, v - 20), min(100.0, v + 20)]} for s, v in [(0, 0.0), (200, 40.0)]]
+    plain = plot_curves([records], tmp_path / "plain.png")
+    drawn = plot_curves([[{**r, **ref} for r in records]], tmp_path / "paper.png")
+    import imageio.v3 as iio
+
+    a, b = iio.imread(plain), iio.imread(drawn)
+    assert a.shape == b.shape
+    # Ours reaches 40 at most: the paper's 96 adds ink in the top band of the axes that ours leaves empty.
+    top = slice(int(a.shape[0] * 0.1), int(a.shape[0] * 0.25))
+    assert (b[top] != a[top]).any(axis=-1).sum() > 200
