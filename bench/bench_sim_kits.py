@@ -3,8 +3,8 @@
 Prints one JSON line per episode (score, steps, wall and CPU seconds of the reset and per
 action, and how far each released object moved between its release and the end of the
 primitive: the drag of the retreating tip) and one summary line per task (success rate,
-seconds per reset, seconds per oracle step, episodes per minute). CPU seconds are given beside wall seconds because on a shared machine the
-wall clock also counts other processes. Run it by hand, never inside tests.
+seconds per reset, seconds per oracle step, episodes per minute). CPU seconds are given beside
+wall seconds because on a shared machine the wall clock also counts other processes. Run it by hand, never inside tests.
 
     python bench/bench_sim_kits.py                              # every variant, 10 episodes each
     python bench/bench_sim_kits.py --tasks packing-shapes --episodes 3 --mode train
