@@ -65,20 +65,28 @@ def split_seeds(data_dir: str | os.PathLike, task: str, split: str, n: int) -> l
     return seeds[:n]
 
 
-def dataset_renderer(data_dir: str | os.PathLike, task: str, split: str) -> str:
-    """The renderer to evaluate ``task``'s ``split`` with: the one recorded in the manifests of
-    its train split (what the policy learned from) and of ``split``. Different recorded
-    renderers are an error; datasets that record none give a loud warning and the default
-    renderer (:func:`cliport.envs.default_renderer`)."""
-    import warnings
-
+def _manifests(data_dir, task: str, split: str, train_task: str | None, field: str) -> dict:
+    """``{"train": (path, value), split: (path, value)}`` for the manifests that exist: the
+    policy's training data (``train_task``'s train split; ``task``'s when not given) and the
+    scenes of ``task``'s ``split``, with the manifest's ``field``."""
     from cliport import data
 
     found = {}
-    for s in dict.fromkeys(("train", split)):
-        folder = data.dataset_dir(data_dir, task, s)
-        if (folder / "manifest.json").is_file():
-            found[s] = (folder / "manifest.json", data.load_manifest(folder).get("renderer"))
+    for label, t in (("train", train_task or task), (split, task)):
+        folder = data.dataset_dir(data_dir, t, "train" if label == "train" else split)
+        if label not in found and (folder / "manifest.json").is_file():
+            found[label] = (folder / "manifest.json", data.load_manifest(folder).get(field))
+    return found
+
+
+def dataset_renderer(data_dir: str | os.PathLike, task: str, split: str, train_task: str | None = None) -> str:
+    """The renderer to evaluate ``task``'s ``split`` with: the one recorded in the manifests of
+    the policy's training data (the train split of ``train_task``, by default ``task``) and of
+    ``split``. Different recorded renderers are an error; datasets that record none give a loud
+    warning and the default renderer (:func:`cliport.envs.default_renderer`)."""
+    import warnings
+
+    found = _manifests(data_dir, task, split, train_task, "renderer")
     recorded = {r for _, r in found.values() if r is not None}
     if len(recorded) > 1:
         raise ValueError("the datasets were rendered with different renderers: "
@@ -93,22 +101,21 @@ def dataset_renderer(data_dir: str | os.PathLike, task: str, split: str) -> str:
     return recorded.pop()
 
 
-def dataset_physics(data_dir: str | os.PathLike, task: str, split: str) -> dict:
+def dataset_physics(data_dir: str | os.PathLike, task: str, split: str, train_task: str | None = None) -> dict:
     """The simulator physics options (``CliportEnv.physics``) to evaluate ``task``'s ``split``
-    with: the ones recorded in its train split's manifest (what the policy learned from;
-    converted original datasets record the original's). A ``split`` manifest that records
-    others, or a train manifest that records none (datasets written before the options were
-    recorded were simulated with ``contact_hold=True, tool_mount='rigid'``), gives a loud
-    warning; without a record the task's defaults are used."""
+    with: the ones recorded in the manifest of the policy's training data (the train split of
+    ``train_task``, by default ``task``; converted original datasets record the original's).
+    A ``split`` manifest that records others, or a training manifest that records none
+    (datasets written before the options were recorded were simulated with
+    ``contact_hold=True, tool_mount='rigid'``), gives a loud warning. Where the training data
+    is not here (a policy scored on another task's scenes, a released checkpoint), the
+    physics the ``split``'s scenes were simulated with are used; without any record, the
+    task's defaults, with a warning."""
     import warnings
 
-    from cliport import data
-
-    found = {}
-    for s in dict.fromkeys(("train", split)):
-        folder = data.dataset_dir(data_dir, task, s)
-        if (folder / "manifest.json").is_file():
-            found[s] = (folder / "manifest.json", data.load_manifest(folder).get("physics"))
+    found = _manifests(data_dir, task, split, train_task, "physics")
+    if "train" not in found and split in found and found[split][1] is not None:
+        return dict(found[split][1])
     trained = found.get("train", (None, None))[1]
     if trained is None:
         warnings.warn(f"{task}: the training dataset's manifest ({found['train'][0] if 'train' in found else 'none'}) "
@@ -219,22 +226,22 @@ def _load_policy(folder: Path, device: str | None):
 
 
 def _episodes_worker(args) -> list[dict]:
-    folder, task, split, seeds, data_dir, device, threads = args
+    folder, task, split, seeds, data_dir, device, threads, train_task = args
     import torch
 
     if threads:
         torch.set_num_threads(threads)
-    return [asdict(r) for r in _run_seeds(Path(folder), task, split, seeds, data_dir, device)]
+    return [asdict(r) for r in _run_seeds(Path(folder), task, split, seeds, data_dir, device, train_task=train_task)]
 
 
 def _run_seeds(folder: Path, task: str, split: str, seeds: Sequence[int], data_dir, device,
-               policy=None, bar=None) -> list[EpisodeResult]:
+               policy=None, bar=None, train_task: str | None = None) -> list[EpisodeResult]:
     from cliport import envs
 
     if policy is None:
         policy = _load_policy(folder, device)
-    renderer = dataset_renderer(data_dir, task, split)
-    physics = dataset_physics(data_dir, task, split)  # the training data's simulator physics
+    renderer = dataset_renderer(data_dir, task, split, train_task)
+    physics = dataset_physics(data_dir, task, split, train_task)  # the training data's simulator physics
     try:  # the dataset's renderer, never silently another one (images differ between renderers)
         env = envs.make(task, mode=split, renderer=renderer, **physics)
     except RuntimeError as e:
@@ -326,9 +333,11 @@ def evaluate(run_dir, task: str, split: str = "val", episodes: int = 100,
         checkpoint = "best" if split == "test" else "all"
     if not run_dir.is_dir():
         raise FileNotFoundError(f"--run {run_dir}: no such run folder")
+    run_json = run_dir / "run.json"
+    run_info = ckpt.read_json(run_json) if run_json.is_file() else {}
+    train_task = run_info.get("task")  # the policy's training data: its renderer and physics
     if data_dir is None:
-        run_json = run_dir / "run.json"
-        data_dir = ckpt.read_json(run_json).get("data_dir") if run_json.is_file() else None
+        data_dir = run_info.get("data_dir")
         if data_dir is None:
             raise ValueError(f"{run_json}: no data_dir recorded; pass --data")
     data_dir = Path(data_dir)
@@ -356,7 +365,8 @@ def evaluate(run_dir, task: str, split: str = "val", episodes: int = 100,
             rec = None if rescore else _read_result(out, seeds)
             if rec is None:
                 results = _score(folder, task, split, seeds, data_dir, device, workers, bar,
-                                 backend=backend, address=address, max_retries=max_retries)
+                                 backend=backend, address=address, max_retries=max_retries,
+                                 train_task=train_task)
                 rec = _record(task, split, step, folder, results)
                 ckpt.atomic_write_json(out, rec)
             elif bar is not None:
@@ -386,16 +396,17 @@ def evaluate(run_dir, task: str, split: str = "val", episodes: int = 100,
 
 def _score(folder: Path, task: str, split: str, seeds: list[int], data_dir: Path, device,
            workers: int, bar, backend: str = "local", address: str | None = None,
-           max_retries: int = 2) -> list[EpisodeResult]:
+           max_retries: int = 2, train_task: str | None = None) -> list[EpisodeResult]:
     workers = max(1, min(int(workers or 1), len(seeds)))
     if workers == 1 and backend == "local":
-        return _run_seeds(folder, task, split, seeds, data_dir, device, bar=bar)
+        return _run_seeds(folder, task, split, seeds, data_dir, device, bar=bar, train_task=train_task)
     from cliport import backends
 
     _load_policy(folder, device)  # fail here, with the file named, rather than in every worker
     chunks = [list(c) for c in np.array_split(np.asarray(seeds), workers) if len(c)]
     threads = max(1, (os.cpu_count() or 1) // workers)
-    jobs = [(str(folder), task, split, [int(s) for s in c], str(data_dir), device, threads) for c in chunks]
+    jobs = [(str(folder), task, split, [int(s) for s in c], str(data_dir), device, threads, train_task)
+            for c in chunks]
     results: list[EpisodeResult] = []
     from cliport.data.demos import simulator_worker_init
 

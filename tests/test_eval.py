@@ -136,3 +136,25 @@ def test_eval_needs_only_the_weights(run, tmp_path):
         (folder / name).unlink(missing_ok=True)
     out = ev.evaluate(copy, TASK, "val", 1, 2, progress=False)
     assert set(out["scores"]) == {"2"}
+
+
+@pytest.mark.slow
+def test_a_policy_is_scored_with_its_own_training_data_physics(run, tmp_path, monkeypatch):
+    """A policy scored on another task's scenes (Table 1 trains on seen colours and tests on
+    unseen ones) is simulated with the physics and renderer of the data it learned from: the
+    run's recorded task, not the scored task's train split (which need not exist)."""
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy, ignore=shutil.ignore_patterns("eval"))
+    info = json.loads((copy / "run.json").read_text())
+    info["task"] = "put-block-in-bowl-seen-colors"
+    (copy / "run.json").write_text(json.dumps(info))
+    asked = []
+    real = ev.dataset_physics
+
+    def spy(data_dir, task, split, train_task=None):
+        asked.append((task, split, train_task))
+        return real(data_dir, task, split, train_task)
+
+    monkeypatch.setattr(ev, "dataset_physics", spy)
+    ev.evaluate(copy, TASK, "val", 1, 2, progress=False)
+    assert asked == [(TASK, "val", "put-block-in-bowl-seen-colors")]

@@ -169,7 +169,7 @@ def test_the_oracle_solves_an_episode_with_the_default_physics(task):
 
 def test_physics_is_recorded_with_the_dataset_and_a_mismatch_warns(tmp_path):
     from cliport.data import demos
-    from cliport.evaluate import dataset_physics
+    from cliport.evaluate import dataset_physics, dataset_renderer
 
     task = "block-insertion"
     trained = {"contact_hold": True, "tool_mount": "rigid"}
@@ -184,6 +184,14 @@ def test_physics_is_recorded_with_the_dataset_and_a_mismatch_warns(tmp_path):
     assert json.loads((tmp_path / f"{task}-val" / "manifest.json").read_text())["physics"] == other
     with pytest.warns(UserWarning, match="trained on physics"):
         assert dataset_physics(tmp_path, task, "val") == trained
+    # a policy scored on another task's scenes (Table 1: trained on seen colours, tested on
+    # unseen) takes its own training data's physics and renderer, not the scored task's
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert dataset_physics(tmp_path, "put-block-in-bowl-unseen-colors", "val", train_task=task) == trained
+        assert dataset_renderer(tmp_path, "put-block-in-bowl-unseen-colors", "val", train_task=task) == "tiny"
+        # where the training data is not here, the scenes' own record decides, quietly
+        assert dataset_physics(tmp_path, task, "val", train_task="packing-boxes") == other
     # a training manifest without the record (written before it existed) warns too
     path = tmp_path / f"{task}-train" / "manifest.json"
     del manifest["physics"]
