@@ -575,7 +575,7 @@ def run_table(table: Table, out: str | Path, data_dir: str | Path | None = None,
             if row.if_no_pretrained is not None and row.label not in table.without_pretrained:
                 fallback = out / "runs" / (_slug(row.label) + NO_PRETRAINED_SUFFIX)
                 if fallback.is_dir() and not (out / "runs" / _slug(row.label)).is_dir():
-                    table.without_pretrained[row.label] = f"as its run folders {fallback} record"
+                    table.without_pretrained[row.label] = f"as its run folders {fallback.relative_to(out)} record"
     records: dict[tuple, dict] = {}
 
     def report() -> list[dict]:
@@ -681,8 +681,16 @@ def cell_columns(c: CellSummary) -> dict:
 
 
 def _phase_minutes(cells: list[dict]) -> dict:
+    """Minutes per phase over the finished cells. Cells that share a run folder (a row trained
+    once on ``train_task`` and scored on several tasks) share its timing file, which holds all
+    of their phases: it is counted once."""
     totals: dict = {}
+    seen: set = set()
     for c in cells:
+        if c.get("run") is not None:
+            if c["run"] in seen:
+                continue
+            seen.add(c["run"])
         for phase, sec in (c.get("seconds") or {}).items():
             totals[phase] = totals.get(phase, 0.0) + sec
     return {k: v / 60 for k, v in totals.items()}

@@ -277,6 +277,12 @@ def test_the_header_says_scale_recipe_episodes_machine_and_time(tmp_path):
     assert "Machine: M1, 2 CPUs." in md
     assert "Time (wall, summed over the finished cells): 30 min" in md and "evaluation (val + test) 30 %" in md
     assert "| Transporter | block-insertion | 10 | 100.0 | [92.9, 100.0] wilson | 50 | 1 |  | 100.0 | +0.0 |" in md
+    # Cells scored from one run folder (trained once, tested on a seen and an unseen task) share
+    # its timing file, which holds both cells' phases: it is counted once, not once per cell.
+    shared = [dict(cells[0], run="runs/A/x-n10-s0"), dict(cells[0], task="place-red-in-green", run="runs/A/x-n10-s0")]
+    assert "Time (wall, summed over the finished cells): 30 min" in ablate.markdown_table(table, shared)
+    apart = [dict(shared[0]), dict(shared[1], run="runs/A/y-n10-s0")]
+    assert "Time (wall, summed over the finished cells): 60 min" in ablate.markdown_table(table, apart)
     # Each cell's val curve, with its test score and the paper's line.
     assert not ablate.curves_plot(table, [], tmp_path / "none.png") and not (tmp_path / "none.png").exists()
     cells[0]["val_curve"] = {"50": 40.0, "100": 85.0, "200": 95.0}
@@ -311,6 +317,12 @@ def test_rows_without_their_pretrained_weights_fall_back_and_say_so(tmp_path, ca
     assert run.parent.name == "CLIPort__single_-no-pretrained"   # never mixed with pretrained runs
     md = ablate.markdown_table(table, [])
     assert "**CLIPort (single): without pretrained weights**" in md and "tests the architecture" in md
+    # A report of finished folders (nothing to run, no probe) finds the fallback from the folder
+    # name and names it relative to the output folder: a committed table names no machine path.
+    (tmp_path / "out" / "runs" / run.parent.name).mkdir(parents=True)
+    ablate.run_table(ablate.load_table(ROOT / "ablations" / "table1_language.yaml", "cpu"), tmp_path / "out", demos=[])
+    md = (tmp_path / "out" / "table.md").read_text()
+    assert "(as its run folders runs/CLIPort__single_-no-pretrained record;" in md and str(tmp_path) not in md
     # Where the weights load, the row keeps them.
     online = ablate.load_table(ROOT / "ablations" / "table1_language.yaml", "cpu")
     assert ablate.check_pretrained(online, probe=lambda preset, overrides: None) == {}
