@@ -178,9 +178,10 @@ scales:
   # ceiling on put-block-in-bowl is about 50 %) and CLIPort, each trained once on the seen-colors
   # train split (the unseen variant's train split holds the same colours) and tested on both
   # variants. CLIPort uses the pretrained CLIP where it can be loaded (cached, or downloadable);
-  # offline it falls back to random-init frozen encoders and the header says so. Estimated on an
-  # AVX2-only 2-core CPU: about 45 min for the Transporter and 2.5 h for CLIPort (about 30 s a
-  # step); not run end to end here.
+  # offline it falls back to random-init frozen encoders and the header says so. Measured on an
+  # AVX2-only 2-core CPU (bench/README.md, "The cpu Table 1"): training 200 steps took 45 min for
+  # the Transporter beside another job and 51 min for CLIPort (12 s a step alone); scoring a
+  # checkpoint on 20 val episodes took 4-7 min, on 50 test episodes about 8 min.
   cpu:
     description: >-
       language tasks on a 2-core CPU: Transporter-only and CLIPort with the CPU recipe, 200 steps
