@@ -72,9 +72,9 @@ def _manifests(data_dir, task: str, split: str, train_task: str | None, field: s
     from cliport import data
 
     found = {}
-    for label, t in (("train", train_task or task), (split, task)):
-        folder = data.dataset_dir(data_dir, t, "train" if label == "train" else split)
-        if label not in found and (folder / "manifest.json").is_file():
+    for label, folder in (("train", data.dataset_dir(data_dir, train_task or task, "train")),
+                          (split, data.dataset_dir(data_dir, task, split))):
+        if label not in found and (folder / "manifest.json").is_file():  # split "train": one entry
             found[label] = (folder / "manifest.json", data.load_manifest(folder).get(field))
     return found
 
