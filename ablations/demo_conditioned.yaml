@@ -101,6 +101,8 @@ scales:
   # rise within 200 steps and whose episodes are short (1-3 actions), 20 val episodes per
   # checkpoint to select one and 50 test episodes to score it. It reports test scores (the
   # selected checkpoint's val score is biased upwards by the selection); the paper's are val.
+  # Only the 10-demo column fits the 2.5 hours: a 1-demo column costs as much again (the same
+  # steps and episodes), so it is left out.
   cpu:
     description: >-
       a table that learns on a 2-core CPU: the Transporter with the CPU recipe, 200 steps, on the
@@ -111,7 +113,7 @@ scales:
     rows:
       - {label: Transporter, preset: transporter}
     tasks: [block-insertion, place-red-in-green, align-box-corner]
-    demos: [1, 10]
+    demos: [10]
     seeds: [0]
     train: {steps: 200, batch_size: 1, save_steps: [50, 100, 200]}
     eval: {val_episodes: 20, test_episodes: 50, workers: 2}

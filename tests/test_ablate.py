@@ -332,12 +332,12 @@ def test_rows_without_their_pretrained_weights_fall_back_and_say_so(tmp_path, ca
 
 def test_run_table_filters_columns_and_reports_the_rest(tmp_path):
     table = ablate.load_table(ROOT / "ablations" / "demo_conditioned.yaml", "cpu")
-    with pytest.raises(ablate.TableError, match=r"--demos: 5 not in the table \(it has 1, 10\)"):
+    with pytest.raises(ablate.TableError, match=r"--demos: 5 not in the table \(it has 10\)"):
         ablate.run_table(table, tmp_path / "out", demos=[5])
     with pytest.raises(ablate.TableError, match="--tasks: sweeping-piles not in the table"):
         ablate.run_table(table, tmp_path / "out", tasks=["sweeping-piles"])
     cells = ablate.run_table(table, tmp_path / "out", demos=[])   # run nothing: report what stands
-    assert len(cells) == len(table.tasks) * 2 and {c["status"] for c in cells} == {"not run"}
+    assert len(cells) == len(table.tasks) and {c["status"] for c in cells} == {"not run"}
     assert (tmp_path / "out" / "table.md").read_text().count("| not run |") == len(cells)
 
 
