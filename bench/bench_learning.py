@@ -51,6 +51,8 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--lr", type=float, default=None, help="Adam's learning rate (default: the paper's 1e-4)")
     p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--eval-workers", type=int, default=1, metavar="N",
+                   help="processes that score each checkpoint's scenes in the local pool (default 1)")
     add_output(p, "output folder: a run folder per preset and demo count, the combined plot "
                   "(default %(default)s)", default="bench-runs/learning")
     add_data_root(p, "where the demos go and are reused from (default: OUT/data)", default=None)
@@ -81,7 +83,7 @@ def main(argv=None) -> int:
                                      overrides=overrides or None, data_dir=data_dir, seed=args.seed,
                                      batch_size=args.batch_size, amp=args.amp, channels_last=args.channels_last,
                                      label=f"{preset} n={demos}", progress=sys.stderr.isatty(), lr=args.lr,
-                                     reference=reference)
+                                     reference=reference, eval_workers=args.eval_workers)
             for r in records:
                 print(json.dumps({"bench": "learning", "device": device_name("cpu"),
                                   "threads": torch.get_num_threads(), **r}), flush=True)
