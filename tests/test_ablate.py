@@ -337,7 +337,7 @@ def test_run_table_filters_columns_and_reports_the_rest(tmp_path):
     with pytest.raises(ablate.TableError, match="--tasks: sweeping-piles not in the table"):
         ablate.run_table(table, tmp_path / "out", tasks=["sweeping-piles"])
     cells = ablate.run_table(table, tmp_path / "out", demos=[])   # run nothing: report what stands
-    assert len(cells) == len(table.tasks) and {c["status"] for c in cells} == {"not run"}
+    assert len(cells) == len(table.tasks) * len(table.demos) and {c["status"] for c in cells} == {"not run"}
     assert (tmp_path / "out" / "table.md").read_text().count("| not run |") == len(cells)
 
 
